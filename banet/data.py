@@ -44,6 +44,7 @@ class ShardedDataset(Dataset):
         self.split = split
         self._reader: ShardReader | None = None
         self._reader_shard = -1
+        self._reader_pid = -1
 
     def __len__(self) -> int:
         return int(self.positions.size)
@@ -57,6 +58,10 @@ class ShardedDataset(Dataset):
 
     def _read(self, item: int, fields) -> dict:
         shard, local = self._locate(item)
+        if self._reader_pid != os.getpid():
+            # A forked DataLoader worker inherits the parent's open shard, whose file offset
+            # the processes would share: every process opens its own.
+            self._reader, self._reader_shard, self._reader_pid = None, -1, os.getpid()
         if shard != self._reader_shard:
             if self._reader is not None:
                 self._reader.close()
@@ -78,7 +83,7 @@ class ShardedDataset(Dataset):
 
     def __getstate__(self):  # open zip files do not pickle into DataLoader workers
         state = self.__dict__.copy()
-        state["_reader"], state["_reader_shard"] = None, -1
+        state["_reader"], state["_reader_shard"], state["_reader_pid"] = None, -1, -1
         return state
 
 

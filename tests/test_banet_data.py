@@ -160,6 +160,23 @@ def test_dataset_splits_and_items(dataset):
     assert np.array_equal(clone[0]["input"].numpy(), ds[0]["input"].numpy())
 
 
+def test_forked_loader_workers_read_their_own_shards(dataset):
+    """Workers forked after the parent opened a shard must not share its file offset."""
+    import torch
+
+    out, _ = dataset
+    ds = open_dataset(out)
+    expected = [ds[i]["input"] for i in (1, 0)]  # the parent now holds shard 0 open
+    picks = torch.utils.data.Subset(ds, [0, 1] * 24)  # every worker reads shard 0 at once
+    ctx = torch.multiprocessing.get_context("fork")
+    loader = torch.utils.data.DataLoader(
+        picks, batch_size=2, num_workers=3, multiprocessing_context=ctx
+    )
+    for batch in loader:
+        assert torch.equal(batch["input"][0], expected[1])
+        assert torch.equal(batch["input"][1], expected[0])
+
+
 def test_shard_reader_round_trip(tmp_path):
     samples = [{"a": np.arange(5, dtype=np.int32), "b": np.ones((2, 3), np.float16)}] * 3
     data = encode_shard(samples)

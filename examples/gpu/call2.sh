@@ -1,18 +1,27 @@
 #!/usr/bin/env bash
-# Call 2: install Warp (second half), CUDA checks and benchmarks, generate the training set.
+# Call 2: install Warp (CUDA second half + warp-clang for CPU kernels), start the detached
+# data/training pipeline, then CPU == CUDA tests and the GPU benchmarks while it generates data.
+# PIPE_MINUTES: minutes from now by which training must end (the pipeline evaluates after).
 source "$(dirname "$0")/common.sh"
 python3 .warp-b/install.py || exit 1
-[ -d .wheels-b ] && python3 -m pip install -q --no-deps --no-index --target /tmp/pylib .wheels-b/*.whl
-python3 -c "import warp as wp; wp.init(); print('warp', wp.__version__, wp.get_cuda_devices())"
+python3 -c "import lzma, shutil; shutil.copyfileobj(lzma.open('.warp-c/warp-clang.so.xz'), open('/tmp/warp/site/warp/bin/warp-clang.so', 'wb'))" || exit 1
+[ -d .wheels-b ] && python3 -m pip install -q --no-deps --no-index --no-compile --target /tmp/pylib .wheels-b/*.whl
+python3 -c "import warp as wp; wp.init(); print('warp', wp.__version__, 'cpu', wp.is_cpu_available(), wp.get_cuda_devices())"
+rm -rf /tmp/proj && mkdir -p /tmp/proj && cp -r banet dissect_env robots agents examples tests pyproject.toml /tmp/proj/
+export PIPE_DEADLINE=$(( $(date +%s) + 60 * ${PIPE_MINUTES:-19} ))
+(cd /tmp/proj && setsid nohup bash examples/gpu/pipeline.sh > /tmp/pipeline.log 2>&1 < /dev/null &)
+log "pipeline started, training ends by $(date -d @$PIPE_DEADLINE +%T)"
 log "CPU == CUDA tests"
-timeout 150 python3 -m pytest -q -x tests/test_sim_batch.py tests/test_sensing.py -k "cuda or CUDA" 2>&1 | tail -5 | tee "$OUT/cuda_tests.txt"
+timeout 150 python3 -m pytest -q -p no:cacheprovider tests/test_cuda.py tests/test_sim_batch.py::test_cpu_equals_cuda tests/test_sensing.py::test_cuda_gives_the_cpu_results 2>&1 | tail -15 | tee "$OUT/cuda_tests.txt"
 log "simulator batch benchmark"
-timeout 150 python3 examples/bench_sim.py --device cuda --batch-sizes 1,64,256,1024 2>&1 | tee "$OUT/bench_sim_cuda.txt"
+timeout 130 python3 examples/bench_sim.py --device cuda --batch-sizes 1,64,256,1024 2>&1 | tee "$OUT/bench_sim_cuda.txt"
+log "prediction end to end on CUDA"
+timeout 40 python3 -m banet.cli bench --random-weights --device cuda --repeats 50 2>&1 | tail -6 | tee -a "$OUT/bench_misc_cuda.txt"
+log "vector env on CUDA"
+timeout 100 python3 examples/bench_env.py --vector --num-envs 256 --device cuda --steps 30 2>&1 | tail -12 | tee -a "$OUT/bench_misc_cuda.txt"
 log "sensing, IK and voxelization on CUDA"
-timeout 60 python3 examples/bench_sensing.py --device cuda --repeats 50 2>&1 | grep -v "^Module" | tail -12 | tee "$OUT/bench_sensing_cuda.txt"
-timeout 60 python3 examples/bench_ik.py --device cuda --backend dh --threads 0 --seconds 1 2>&1 | tail -16 | tee "$OUT/bench_ik_cuda.txt"
-timeout 60 python3 examples/bench_voxelize.py --device cuda 2>&1 | grep -v "^Module" | tail -14 | tee "$OUT/bench_voxelize_cuda.txt"
-log "training set"
-timeout ${GEN_SECONDS:-150} python3 -m banet.cli generate --num-samples 5000 --out $DATA/train --seed 1 --workers 15 --no-progress 2>&1 | tail -20 | tee "$OUT/generate_train.txt"
-python3 -c "from banet.shards import Manifest; m=Manifest.load('$DATA/train'); print('train samples so far', m.count, 'dropped', m.dropped)" | tee -a "$OUT/generate_train.txt"
+timeout 40 python3 examples/bench_sensing.py --device cuda --repeats 50 2>&1 | grep -v "^Module" | tail -12 | tee -a "$OUT/bench_misc_cuda.txt"
+timeout 30 python3 examples/bench_ik.py --device cuda --backend dh --threads 0 --seconds 1 2>&1 | tail -16 | tee -a "$OUT/bench_misc_cuda.txt"
+timeout 30 python3 examples/bench_voxelize.py --device cuda 2>&1 | grep -v "^Module" | tail -14 | tee -a "$OUT/bench_misc_cuda.txt"
+source "$(dirname "$0")/collect.sh"
 log done

@@ -5,6 +5,7 @@ mkdir -p "$OUT"
 export PYTHONPATH=$PWD:/tmp/pylib:/tmp/warp/site:${PYTHONPATH:-}
 export PYTHONUNBUFFERED=1
 export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1
-DATA=/tmp/banet-data
-RUN=/tmp/banet-run
+DATA=${DATA:-/tmp/banet-data}
+RUN=${RUN:-/tmp/banet-run}
+DEV=${DEV:-cuda}
 log() { echo "== $(date +%T) $*"; }

@@ -1,0 +1,26 @@
+#!/usr/bin/env bash
+# Runs detached (setsid, started by call2.sh) across calls 2-4 on one warm GPU machine:
+# the training and test sets, a one-cycle schedule sized to the time left, training, evaluation.
+# Reads PIPE_DEADLINE (unix time by which training must end) and GEN_WORKERS; writes /tmp/pipe/
+# (logs, state) and $RUN (checkpoints); collect.sh copies what matters to $OUT in each call.
+source "$(dirname "$0")/common.sh"
+P=${PIPE:-/tmp/pipe}
+mkdir -p $P
+state() { echo "$(date +%T) $*" >> $P/state; }
+state "training set"
+python3 -m banet.cli generate --num-samples ${NUM_TRAIN:-5000} --out $DATA/train --seed 1 \
+  --workers ${GEN_WORKERS:-13} --no-progress > $P/generate_train.txt 2>&1 || { state "failed: training set"; exit 1; }
+state "test set"
+python3 -m banet.cli generate --num-samples ${NUM_TEST:-380} --out $DATA/test --seed 2 \
+  --workers ${GEN_WORKERS:-13} --no-progress > $P/generate_test.txt 2>&1 || { state "failed: test set"; exit 1; }
+EPOCHS=$(python3 examples/gpu/plan_epochs.py --device $DEV --repeats ${PLAN_REPEATS:-12} --train $DATA/train --deadline $PIPE_DEADLINE 2>> $P/state)
+MINUTES=$(python3 -c "import time; print(round(max(1.0, ($PIPE_DEADLINE - time.time()) / 60), 2))")
+state "train: $EPOCHS epochs, at most $MINUTES minutes"
+python3 -m banet.cli train --data $DATA/train --out $RUN --device $DEV --preload --num-workers 8 \
+  --no-deterministic --epochs ${EPOCHS:-40} --max-minutes $MINUTES --no-progress > $P/train.txt 2>&1 || state "train exited $?"
+cp $RUN/log.csv $P/ 2>/dev/null
+state "evaluate"
+python3 -m banet.cli evaluate --test $DATA/test --weights $RUN/best.pt --out $P/eval --device $DEV \
+  --workers ${EVAL_WORKERS:-15} --no-progress > $P/evaluate.txt 2>&1 || state "evaluate exited $?"
+python3 -m banet.cli inspect $DATA/test --png $P/eval/inspect_test.png > $P/inspect_test.txt 2>&1
+state "done"

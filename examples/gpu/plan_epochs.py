@@ -1,0 +1,77 @@
+"""Epochs of the one-cycle schedule that fit before a deadline, from a timed training step.
+
+The one-cycle schedule is fixed by ``--epochs`` at the start, so a run cut off by
+``--max-minutes`` never anneals; this sizes it instead. Times a few AdamW steps of the default
+model at batch 32 with the trainer's mixed precision, adds a third of a step per validation
+batch, and prints the epoch count (details on stderr).
+
+    python examples/gpu/plan_epochs.py --train /tmp/banet-data/train --deadline 1765700000
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+
+import torch
+
+from banet.data import open_dataset, split_positions
+from banet.losses import dice_bce_loss
+from banet.model import UNet, UNetConfig
+
+
+def step_seconds(batch: int, device: str, repeats: int = 12, warmup: int = 4) -> float:
+    """Median wall time of one training step of the default model (bf16 autocast on CUDA)."""
+    torch.backends.cudnn.benchmark = True
+    sync = torch.cuda.synchronize if device == "cuda" else lambda: None
+    cfg = UNetConfig()
+    model = UNet(cfg).to(device).train()
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
+    x = torch.randn(batch, cfg.in_channels, 64, 64, 64, device=device)
+    y = (torch.rand(batch, 1, 64, 64, 64, device=device) > 0.8).float()
+    times = []
+    for i in range(warmup + repeats):
+        sync()
+        t = time.perf_counter()
+        opt.zero_grad(set_to_none=True)
+        with torch.autocast(device, dtype=torch.bfloat16, enabled=device == "cuda"):
+            loss = dice_bce_loss(model(x), y)
+        loss.backward()
+        opt.step()
+        sync()
+        if i >= warmup:
+            times.append(time.perf_counter() - t)
+    return sorted(times)[len(times) // 2]
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__)
+    p.add_argument("--train", required=True, help="training dataset directory")
+    p.add_argument("--deadline", type=float, required=True, help="unix time to end training by")
+    p.add_argument("--batch", type=int, default=32)
+    p.add_argument("--device", default="cuda", choices=("cpu", "cuda"))
+    p.add_argument("--repeats", type=int, default=12, help="timed steps")
+    p.add_argument("--startup", type=float, default=90.0, help="seconds for preload and start")
+    p.add_argument("--safety", type=float, default=0.85, help="share of the time to plan for")
+    p.add_argument("--min-epochs", type=int, default=5)
+    p.add_argument("--max-epochs", type=int, default=120)
+    args = p.parse_args()
+    n = len(open_dataset(args.train))
+    n_train, n_val = (len(split_positions(n, s)) for s in ("train", "val"))
+    step = step_seconds(args.batch, args.device, args.repeats)
+    epoch = (math.ceil(n_train / args.batch) + math.ceil(n_val / args.batch) / 3) * step + 1.0
+    budget = args.deadline - time.time() - args.startup
+    epochs = max(args.min_epochs, min(args.max_epochs, int(args.safety * budget / epoch)))
+    print(
+        f"plan: {n_train} train + {n_val} val samples, step {step * 1e3:.1f} ms, "
+        f"epoch ~{epoch:.1f} s, budget {budget:.0f} s -> {epochs} epochs",
+        file=sys.stderr,
+    )
+    print(epochs)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

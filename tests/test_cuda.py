@@ -1,0 +1,102 @@
+"""CUDA gives the CPU's results: FEM solves, voxelization, BA-Net prediction and the vector env.
+
+Skipped where Warp or PyTorch sees no GPU (CI); run on the GPU machine (examples/gpu/call2.sh).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+import warp as wp
+
+from banet.model import UNet, UNetConfig, save_weights
+from banet.predict import AttachmentPredictor
+from banet.voxelize import voxelize
+from dissect_env.sim import Material, StaticSolver, displacement_grasp, select_grasp_nodes
+from dissect_env.tissue import generate_tissue
+
+pytestmark = pytest.mark.skipif(
+    not (wp.is_cuda_available() and torch.cuda.is_available()), reason="needs a CUDA device"
+)
+
+
+@pytest.fixture(scope="module")
+def tissue():
+    mesh = generate_tissue(rng=3)
+    x = mesh.nodes[:, 0]
+    attached = mesh.bottom_nodes() & (x < np.median(x))
+    return mesh, attached
+
+
+@pytest.mark.parametrize("model", ["stvk", "neohookean_log", "linear"])
+def test_single_solve_matches(tissue, model):
+    mesh, attached = tissue
+    surface = np.flatnonzero(mesh.surface_mask())
+    centre = mesh.nodes[surface[np.argmax(mesh.nodes[surface, 0] + mesh.nodes[surface, 2])]]
+    grasped = select_grasp_nodes(mesh, centre, 0.006)
+    bcs = displacement_grasp(mesh, np.flatnonzero(attached), grasped, (0.0, 0.01, 0.02))
+    mat = Material(young=8e3, poisson=0.43, model=model)
+    cpu = StaticSolver(mesh, mat, device="cpu").solve(bcs)
+    gpu = StaticSolver(mesh, mat, device="cuda").solve(bcs)
+    assert cpu.converged and gpu.converged, (cpu.message, gpu.message)
+    scale = np.abs(cpu.displacement).max()
+    assert scale > 0.01
+    assert np.abs(cpu.displacement - gpu.displacement).max() <= 1e-3 * scale
+
+
+def test_voxelize_matches(tissue):
+    mesh, attached = tissue
+    visible = mesh.surface_mask() & ~attached
+    rng = np.random.default_rng(0)
+    disp = np.where(visible[:, None], rng.normal(0, 0.005, (mesh.num_nodes, 3)), 0.0)
+    a = voxelize(mesh, disp.astype(np.float32), visible, device="cpu")
+    b = voxelize(mesh, disp.astype(np.float32), visible, device="cuda")
+    np.testing.assert_allclose(a, b, atol=1e-6)
+
+
+def test_prediction_matches(tmp_path, tissue):
+    mesh, attached = tissue
+    torch.manual_seed(0)
+    save_weights(UNet(UNetConfig()), tmp_path / "w.pt")
+    visible = mesh.surface_mask() & ~attached
+    disp = np.where(visible[:, None], 0.01, 0.0) * np.ones((1, 3), dtype=np.float32)
+    probs = [
+        AttachmentPredictor.from_pretrained(tmp_path / "w.pt", device=d, precision="fp32")
+        .predict(mesh, visible, disp.astype(np.float32))
+        .probabilities
+        for d in ("cpu", "cuda")
+    ]
+    # cuDNN and oneDNN sum in different orders (TF32 is off for fp32 inference).
+    np.testing.assert_allclose(probs[0], probs[1], atol=2e-3)
+
+
+def _split(obs, infos, i):
+    o = {k: v[i] for k, v in obs.items()}
+    info = {k: v[i] for k, v in infos.items() if not k.startswith("_") and not isinstance(v, dict)}
+    return o, info
+
+
+def test_vector_env_matches():
+    from agents.scripted import ScriptedConfig, ScriptedRetraction
+    from dissect_env.envs.vector import TissueRetractionVectorEnv
+
+    runs = []
+    for device in ("cpu", "cuda"):
+        venv = TissueRetractionVectorEnv(2, device=device)
+        obs, infos = venv.reset(seed=7)
+        policies = [ScriptedRetraction(ScriptedConfig(source="oracle")) for _ in range(2)]
+        for i, p in enumerate(policies):
+            p.reset(*_split(obs, infos, i))
+        trace = []
+        for _ in range(12):
+            acts = np.stack([p.act(*_split(obs, infos, i)) for i, p in enumerate(policies)])
+            obs, rew, term, trunc, infos = venv.step(acts)
+            trace.append((obs["tissue_visible"].copy(), rew.copy()))
+            if term.any() or trunc.any():
+                break
+        runs.append(trace)
+    assert len(runs[0]) == len(runs[1])
+    for (oa, ra), (ob, rb) in zip(*runs, strict=True):
+        np.testing.assert_allclose(oa, ob, atol=2e-5)
+        np.testing.assert_allclose(ra, rb, rtol=1e-3, atol=1e-6)
