@@ -11,17 +11,24 @@ rm -rf /tmp/proj && mkdir -p /tmp/proj && cp -r banet dissect_env robots agents 
 export PIPE_DEADLINE=$(( $(date +%s) + 60 * ${PIPE_MINUTES:-19} ))
 (cd /tmp/proj && setsid nohup bash examples/gpu/pipeline.sh > /tmp/pipeline.log 2>&1 < /dev/null &)
 log "pipeline started, training ends by $(date -d @$PIPE_DEADLINE +%T)"
+T0=$(date +%s)
+# Runs a benchmark only while the call has time left (the call must end within its 10 minutes).
+step() { if [ $(( $(date +%s) - T0 )) -lt ${STEP_LIMIT:-520} ]; then timeout "$@"; else echo "skipped (no time left): $*"; fi; }
 log "CPU == CUDA tests"
-timeout 150 python3 -m pytest -q -p no:cacheprovider tests/test_cuda.py tests/test_sim_batch.py::test_cpu_equals_cuda tests/test_sensing.py::test_cuda_gives_the_cpu_results 2>&1 | tail -15 | tee "$OUT/cuda_tests.txt"
+step 150 python3 -m pytest -q -p no:cacheprovider tests/test_cuda.py tests/test_sim_batch.py::test_cpu_equals_cuda tests/test_sensing.py::test_cuda_gives_the_cpu_results 2>&1 | tail -15 | tee "$OUT/cuda_tests.txt"
 log "simulator batch benchmark"
-timeout 130 python3 examples/bench_sim.py --device cuda --batch-sizes 1,64,256,1024 2>&1 | tee "$OUT/bench_sim_cuda.txt"
+step 130 python3 examples/bench_sim.py --device cuda --batch-sizes 1,64,256,1024 2>&1 | tee "$OUT/bench_sim_cuda.txt"
+log "BA-Net network latency (CUDA, with host-device copies)"
+step 60 python3 examples/bench_banet.py --device cuda --configs w8x2 --paths eager fp32 fp16 bf16 --repeats 50 --warmup 10 2>&1 | tee "$OUT/bench_banet_cuda.txt"
 log "prediction end to end on CUDA"
-timeout 40 python3 -m banet.cli bench --random-weights --device cuda --repeats 50 2>&1 | tail -6 | tee -a "$OUT/bench_misc_cuda.txt"
+step 40 python3 -m banet.cli bench --random-weights --device cuda --repeats 50 2>&1 | tail -6 | tee -a "$OUT/bench_banet_cuda.txt"
 log "vector env on CUDA"
-timeout 100 python3 examples/bench_env.py --vector --num-envs 256 --device cuda --steps 30 2>&1 | tail -12 | tee -a "$OUT/bench_misc_cuda.txt"
+step 90 python3 examples/bench_env.py --vector --num-envs 256 --device cuda --steps 30 2>&1 | tail -12 | tee -a "$OUT/bench_misc_cuda.txt"
+log "BA-Net training throughput"
+step 40 python3 examples/bench_banet.py --device cuda --mode train --batch 32 --configs w8x2 --paths bf16 fp32 --repeats 5 --warmup 2 2>&1 | tee -a "$OUT/bench_banet_cuda.txt"
 log "sensing, IK and voxelization on CUDA"
-timeout 40 python3 examples/bench_sensing.py --device cuda --repeats 50 2>&1 | grep -v "^Module" | tail -12 | tee -a "$OUT/bench_misc_cuda.txt"
-timeout 30 python3 examples/bench_ik.py --device cuda --backend dh --threads 0 --seconds 1 2>&1 | tail -16 | tee -a "$OUT/bench_misc_cuda.txt"
-timeout 30 python3 examples/bench_voxelize.py --device cuda 2>&1 | grep -v "^Module" | tail -14 | tee -a "$OUT/bench_misc_cuda.txt"
+step 40 python3 examples/bench_sensing.py --device cuda --repeats 50 2>&1 | grep -v "^Module" | tail -12 | tee -a "$OUT/bench_misc_cuda.txt"
+step 30 python3 examples/bench_ik.py --device cuda --backend dh --threads 0 --seconds 1 2>&1 | tail -16 | tee -a "$OUT/bench_misc_cuda.txt"
+step 30 python3 examples/bench_voxelize.py --device cuda 2>&1 | grep -v "^Module" | tail -14 | tee -a "$OUT/bench_misc_cuda.txt"
 source "$(dirname "$0")/collect.sh"
 log done
