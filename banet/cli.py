@@ -287,6 +287,90 @@ def _run_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_phantoms(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--quick",
+        action="store_true",
+        help="a small subset (circle, 1 configuration, 2 grasps, 20/40 mm lifts; < 1 min)",
+    )
+    src = p.add_mutually_exclusive_group()
+    src.add_argument("--weights", default=None, help="weights or checkpoint (default: shipped)")
+    src.add_argument(
+        "--random-weights",
+        action="store_true",
+        help="an untrained default network (tests/CI: every number is then meaningless)",
+    )
+    p.add_argument("--out", default=None, help="write table2.md, cases.csv and PNGs here")
+    p.add_argument(
+        "--mode",
+        choices=("oracle", "estimated", "both"),
+        default="both",
+        help="correspondence: the simulation's own, non-rigid registration, or both",
+    )
+    p.add_argument("--device", choices=("cpu", "cuda"), default="cpu", help="network and FEM")
+    p.add_argument("--workers", type=int, default=1, help="worker processes (spawn; default 1)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the depth noise (default 0)")
+    p.add_argument("--figure-cases", type=int, default=3, help="columns of fig5/fig6 (0: none)")
+    p.add_argument(
+        "--twin-model",
+        choices=("stvk", "neohookean", "neohookean_log", "linear"),
+        default="neohookean",
+        help="law of the digital twin that re-simulates with predicted/true attachments "
+        "(default neohookean; stvk, the paper's, fails beyond 30-50 mm lifts)",
+    )
+    p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+
+
+def _run_phantoms(args: argparse.Namespace) -> int:
+    from banet.phantom_experiment import (
+        ExperimentConfig,
+        markdown_report,
+        quick_config,
+        run_experiment,
+        runtime_summary,
+        write_outputs,
+    )
+
+    if args.workers < 1:
+        raise ValueError(f"--workers must be >= 1, got {args.workers}")
+    if args.figure_cases < 0:
+        raise ValueError(f"--figure-cases must be >= 0, got {args.figure_cases}")
+    if args.seed < 0:
+        raise ValueError(f"--seed must be >= 0, got {args.seed}")
+    if args.weights is None and not args.random_weights:
+        from banet.predict import shipped_weights_path
+
+        if not shipped_weights_path().is_file():
+            raise FileNotFoundError(
+                f"no shipped BA-Net weights at {shipped_weights_path()}; pass --weights PATH "
+                "(e.g. best.pt of `banet train`) or --random-weights (untrained, numbers "
+                "meaningless)"
+            )
+    if args.random_weights:
+        print(
+            "banet phantoms: WARNING: random (untrained) weights, every metric is meaningless",
+            file=sys.stderr,
+        )
+    cfg = quick_config(args.seed) if args.quick else ExperimentConfig(seed=args.seed)
+    cfg = cfg.replace(twin_model=args.twin_model)
+    result = run_experiment(
+        cfg,
+        args.weights,
+        random_weights=args.random_weights,
+        mode=args.mode,
+        device=args.device,
+        workers=args.workers,
+        progress=not args.no_progress,
+        quick=args.quick,
+    )
+    print(markdown_report(result))
+    if args.out is not None:
+        for path in write_outputs(result, args.out, args.figure_cases):
+            print(f"wrote {path}")
+    print(runtime_summary(result))
+    return 0
+
+
 SUBCOMMANDS: dict[
     str,
     tuple[str, Callable[[argparse.ArgumentParser], None], Callable[[argparse.Namespace], int]],
@@ -307,6 +391,11 @@ SUBCOMMANDS: dict[
         _run_evaluate,
     ),
     "inspect": ("dataset statistics and a PNG of a few samples", _add_inspect, _run_inspect),
+    "phantoms": (
+        "Table II: the paper's phantom experiment in simulation (DSC, TPR, AVE, AVE Same)",
+        _add_phantoms,
+        _run_phantoms,
+    ),
     "train": ("train the BA-Net UNet (checkpoints, --resume, CSV log)", _add_train, _run_train),
 }
 

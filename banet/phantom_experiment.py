@@ -1,0 +1,1298 @@
+"""`banet phantoms`: the paper's real-world phantom experiment (IV-B, Table II) in simulation.
+
+What is simulated, and why each piece stands in for the paper's lab:
+
+- *Reality.* The four silicone phantoms of `dissect_env.tissue.phantoms` (outlines, thickness,
+  RAB stitchings, grasp points, snap-fit capsule) are simulated with a law BA-Net never saw in
+  training: the compressible Neo-Hookean with a log barrier (``neohookean_log``; training data
+  and the paper's network use other laws, see `banet.samples`), with gravity (density 1070
+  kg/m^3, Ecoflex) and frictionless contact with the board (the plane z = 0) and, for
+  pre-deformed starts, the capsule (`Obstacle.from_height_function`), so no node goes below
+  them. Stiffness per phantom (the "shore hardness" of its silicone, `PhantomSpec.young`, the
+  Smooth-On datasheet 100 % modulus): circle and clover Ecoflex 00-30, E = 69 kPa; rectangle
+  and drop Ecoflex 00-50, E = 83 kPa; Poisson's ratio 0.45. The tool lifts the grasped nodes
+  (surface nodes within `grasp_radius` of the top point above the grasp point) straight up
+  from rest in `lift_step` (10 mm) steps up to `max_lift` (60 mm; "the maximum feasible
+  extent": a series stops at the first lift whose solve does not converge; that lift is
+  counted as failed and the lifts above it as not reached, both listed in the report).
+- *Sensing.* A D435-like camera (`robots.camera.default_workspace_camera`, 848 x 480, 0.45 m
+  from the board, 60 degrees elevation) ray casts the deformed phantom, the board, the capsule
+  (pre-deformed starts) and the PSM: the arm's RCM sits at a fixed port (`port`), inverse
+  kinematics puts the tool tip at the grasp (closed jaws), and the shaft, wrist and jaws
+  occlude the phantom. Depth gets the D435 error model (`simulate_d435`); the tissue pixels
+  (the segmentation is taken as perfect) are back-projected into the board frame.
+- *Correspondence* (cloud -> displacement of the visible rest surface), two modes:
+  ``"oracle"``: the ray caster's own answer, the visible surface nodes and their true
+  displacement; ``"estimated"``: non-rigid registration of the rest surface to the noisy
+  cloud (`dissect_env.sensing.registration.register_surface`, warm-started from the previous
+  lift of the series), its matched nodes and their estimated displacement. The correspondence
+  error is the mean distance (mm) between estimated and true displacement over matched nodes.
+- *Prediction.* BA-Net (`banet.predict.AttachmentPredictor`) takes the rest mesh, the visible
+  (matched) nodes and their displacement.
+- *Digital twin* (the simulations with predicted or true attachments): the grasped nodes'
+  displacement is prescribed (no force sensing, as in the paper), attachments fixed, gravity
+  on, and -- as in the paper -- no board contact: "simulations fixing ground truth points do
+  not take into account the constraint provided by the RAB", which is why a prediction that
+  also fixes the board contact can beat AVE Same. Its law is `twin_model` (default the stable
+  ``neohookean``; ``stvk``, the paper's, fails to converge beyond 30-50 mm lifts on these
+  phantoms, measured on config 0 of every phantom).
+
+Metrics (Table II):
+
+- DSC and TPR on the voxel grids, prediction (>= `threshold`) against `label_grid` of the true
+  attachments (`banet.metrics`), as `banet evaluate` does.
+- AVE, as the paper defines it for the real experiment: "the error between each point in the
+  acquired point cloud and the corresponding one in the deformed configuration [simulated with
+  the predicted attachments], relative to the AVE at rest". Ours, per acquisition: the mean
+  distance (mm) between every cloud point and the twin's position of the rest-surface point it
+  corresponds to, minus the same mean at rest (the lift-0 cloud of the same series against the
+  undeformed mesh), which holds the sensor noise and correspondence error (the paper's median
+  AVE at rest was 4.8 mm). The correspondence of a cloud point is, in oracle mode, the exact
+  surface point its ray hit (barycentric on the hit face); in estimated mode the matched node
+  nearest to it after registration. The difference can be negative.
+- AVE Same: the same with the true attachments fixed in the twin.
+- Contact as attached: the share of the free bottom nodes pressed on the board or capsule
+  (non-zero contact force in the reality solve) that BA-Net predicts attached: the paper's
+  observation that the network "predicts the whole area where the phantom is in contact with
+  the RAB as attached".
+- Grasp row: per phantom, configuration and start, the intersection of the predictions of all
+  its grasp points at 4 cm (a node or cell is fixed only if every prediction fixes it); its
+  AVE is the mean over those grasp points of the AVE of the twin with the intersection fixed.
+
+Rows: per phantom (all lifts and both starts), Lift 2/4/6 cm, Flat, Pre-deformed, Grasp; the
+median (25th-75th percentile) of each metric and the number of acquisitions, failures listed.
+
+Known gaps to the lab: the simulated "reality" differs from the twin only by its law and by
+the board contact, so AVE Same comes out far below the paper's 3-4 mm (measured: medians
+0.0-1.6 mm per row on the full grid); there is no time-dependent silicone, no calibration
+error and the tissue segmentation of the cloud is perfect. Lift 0 (the AVE reference) is the
+undeformed mesh: on its support, gravity only presses the phantom on (and the contact solve
+of that state does not converge from rest). Full grid, oracle mode, random weights, 2 workers
+on a 2-core CPU: 256 s; the quick subset with both modes, 1 worker: about 25 s.
+
+The grid runs one task per (phantom, configuration, start), all its grasp points and lifts, in
+worker processes (spawn) like `banet evaluate`; every random draw (depth noise) comes from a
+seed sequence of (seed, case), so the result does not depend on the number of workers.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+import math
+import multiprocessing as mp
+import os
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from banet.metrics import dice_score, true_positive_rate
+from banet.voxelize import label_grid
+from dissect_env.fileio import atomic_write_bytes, atomic_write_text
+from dissect_env.sim import BoundaryConditions, Material, Obstacle, StaticSolver, displacement_grasp
+from dissect_env.sim.material import MODELS
+from dissect_env.tissue.mesh import TetMesh
+from dissect_env.tissue.phantoms import PHANTOMS, RAB, Capsule, phantom
+
+MODES = ("oracle", "estimated")
+STARTS = ("flat", "predeformed")
+PHANTOM_NAMES = ("circle", "clover", "rectangle", "drop")
+BOARD_POSE = np.eye(4)
+"""world_T_board: the simulation's world frame is the board frame (RAB top face z = 0)."""
+
+PAPER_TABLE_II = {
+    "Circle": ("0.28 (0.16-0.40)", "68.7 (33.3-93.3)", "3.2 (2.1-5.0)", "3.5 (2.4-4.8)", "101"),
+    "Clover": ("0.40 (0.26-0.46)", "62.8 (48.8-79.0)", "3.1 (1.8-5.8)", "3.0 (2.0-4.7)", "79"),
+    "Rectangle": ("0.43 (0.37-0.51)", "86.7 (66.5-100.0)", "3.7 (2.1-7.3)", "4.2 (2.5-6.2)", "85"),
+    "Drop": ("0.54 (0.42-0.66)", "75.6 (52.6-89.7)", "3.4 (2.0-5.0)", "3.6 (2.4-5.0)", "80"),
+    "Lift 2cm": ("0.41 (0.31-0.48)", "72.6 (49.4-93.8)", "3.9 (2.2-6.1)", "3.8 (2.6-5.4)", "85"),
+    "Lift 4cm": ("0.44 (0.29-0.53)", "70.6 (54.7-86.7)", "5.0 (2.1-7.4)", "4.8 (3.1-5.7)", "44"),
+    "Lift 6cm": ("0.44 (0.37-0.56)", "76.3 (55.4-89.9)", "3.9 (1.7-7.9)", "4.5 (1.9-7.2)", "15"),
+    "Flat": ("0.41 (0.30-0.50)", "82.1 (60.1-97.8)", "2.8 (1.8-4.8)", "3.1 (2.3-4.8)", "198"),
+    "Pre-deformed": (
+        "0.40 (0.27-0.49)",
+        "65.1 (34.7-84.3)",
+        "4.1 (2.4-7.2)",
+        "3.8 (2.6-5.7)",
+        "147",
+    ),
+    "Grasp": ("0.50 (0.23-0.56)", "51.5 (35.4-60.0)", "7.4 (4.5-9.8)", "-", "24"),
+}
+PAPER_LOWEST_TPR = 62.8
+"""The paper's lowest per-phantom median TPR (clover), the done-when bar of the experiment."""
+
+
+# ----------------------------------------------------------------------------- configuration
+@dataclass(frozen=True)
+class ExperimentConfig:
+    """The experiment grid and its simulation settings (SI units; defaults = the paper's grid).
+
+    Attributes:
+        phantoms: phantom names (`PHANTOMS`).
+        configs: attachment configuration indices per phantom (each has 3).
+        max_grasps: use at most this many grasp points per configuration (None: all, 3-4).
+        starts: "flat" and/or "predeformed" (draped over the snap-fit capsule).
+        lift_step: lift increment (m); acquisitions at every multiple up to `max_lift`.
+        max_lift: highest lift attempted (m).
+        report_lifts: lifts (m) that get their own table rows.
+        intersection_lift: lift (m) of the Grasp (intersection) row.
+        edge_length: target mesh edge length (m).
+        stitch_radius: bottom nodes this close (x, y) to a used RAB hole are attached (m).
+        grasp_radius: surface nodes this close to the grasp's top point are grasped (m).
+        poisson, density: of the silicone (Pa/Pa, kg/m^3).
+        reality_model: constitutive law of the simulated phantoms.
+        twin_model: law of the digital twin that re-simulates with predicted/true attachments.
+        twin_gravity: the twin applies gravity (it never has the board).
+        port: the PSM's remote centre of motion in the board frame (m).
+        noise: apply the D435 depth error model (else the ideal ray-cast depth).
+        threshold: probability at or above which a node or cell is predicted attached.
+        seed: base seed of the depth noise.
+    """
+
+    phantoms: tuple[str, ...] = PHANTOM_NAMES
+    configs: tuple[int, ...] = (0, 1, 2)
+    max_grasps: int | None = None
+    starts: tuple[str, ...] = STARTS
+    lift_step: float = 0.010
+    max_lift: float = 0.060
+    report_lifts: tuple[float, ...] = (0.020, 0.040, 0.060)
+    intersection_lift: float = 0.040
+    edge_length: float = 0.0047
+    stitch_radius: float = 0.007
+    grasp_radius: float = 0.005
+    poisson: float = 0.45
+    density: float = 1070.0
+    reality_model: str = "neohookean_log"
+    twin_model: str = "neohookean"
+    twin_gravity: bool = True
+    port: tuple[float, float, float] = (0.06, -0.10, 0.17)
+    noise: bool = True
+    threshold: float = 0.5
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if not self.phantoms or any(p not in PHANTOMS for p in self.phantoms):
+            raise ValueError(
+                f"phantoms: expected names from {sorted(PHANTOMS)}, got {self.phantoms}"
+            )
+        if not self.configs or any(not (isinstance(c, int) and 0 <= c < 3) for c in self.configs):
+            raise ValueError(f"configs: expected indices in [0, 3), got {self.configs}")
+        if self.max_grasps is not None and not (
+            isinstance(self.max_grasps, int) and self.max_grasps >= 1
+        ):
+            raise ValueError(f"max_grasps: expected None or an integer >= 1, got {self.max_grasps}")
+        if not self.starts or any(s not in STARTS for s in self.starts):
+            raise ValueError(f"starts: expected values from {STARTS}, got {self.starts}")
+        for name in ("lift_step", "max_lift", "edge_length", "stitch_radius", "grasp_radius"):
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
+                raise ValueError(f"{name}: expected a positive length in metres, got {v!r}")
+        if self.max_lift < self.lift_step:
+            raise ValueError(
+                f"max_lift: expected >= lift_step {self.lift_step}, got {self.max_lift}"
+            )
+        if self.max_lift > 0.15:
+            raise ValueError(f"max_lift: expected at most 0.15 m, got {self.max_lift}")
+        if not -1.0 < self.poisson < 0.5:
+            raise ValueError(f"poisson: expected a ratio in (-1, 0.5), got {self.poisson}")
+        if not self.density >= 0:
+            raise ValueError(f"density: expected >= 0 kg/m^3, got {self.density}")
+        for name in ("reality_model", "twin_model"):
+            if getattr(self, name) not in MODELS:
+                raise ValueError(f"{name}: expected one of {MODELS}, got {getattr(self, name)!r}")
+        if not 0.0 <= self.threshold <= 1.0:
+            raise ValueError(f"threshold: expected a probability in [0, 1], got {self.threshold}")
+        if len(self.port) != 3 or not all(math.isfinite(float(v)) for v in self.port):
+            raise ValueError(f"port: expected 3 finite coordinates (m), got {self.port!r}")
+        if not isinstance(self.seed, int) or self.seed < 0:
+            raise ValueError(f"seed: expected an integer >= 0, got {self.seed!r}")
+
+    @property
+    def lifts(self) -> tuple[float, ...]:
+        """Lifts (m) of a series, rest excluded: lift_step, 2 lift_step, ... <= max_lift."""
+        n = math.floor(self.max_lift / self.lift_step + 1e-6)
+        return tuple(round(k * self.lift_step, 6) for k in range(1, n + 1))
+
+    def replace(self, **changes) -> ExperimentConfig:
+        return dataclasses.replace(self, **changes)
+
+
+def quick_config(seed: int = 0) -> ExperimentConfig:
+    """The CI subset (under a minute on 2 cores): circle, configuration 0, two grasp points,
+    flat and pre-deformed, lifts 20 and 40 mm, a coarser mesh (8 acquisitions per mode)."""
+    return ExperimentConfig(
+        phantoms=("circle",),
+        configs=(0,),
+        max_grasps=2,
+        lift_step=0.020,
+        max_lift=0.040,
+        report_lifts=(0.020, 0.040),
+        edge_length=0.006,
+        seed=seed,
+    )
+
+
+@dataclass(frozen=True)
+class Group:
+    """One task of the grid: a phantom, an attachment configuration, a start and its grasps."""
+
+    phantom: str
+    config: int
+    start: str
+    grasps: tuple[int, ...]
+
+    @property
+    def key(self) -> str:
+        return f"{self.phantom}-c{self.config}-{self.start}"
+
+
+def experiment_grid(cfg: ExperimentConfig) -> list[Group]:
+    """Every (phantom, configuration, start) of `cfg` with its grasp point indices."""
+    groups = []
+    for name in cfg.phantoms:
+        spec = PHANTOMS[name]
+        for c in cfg.configs:
+            n = len(spec.configs[c].grasp_points)
+            if cfg.max_grasps is not None:
+                n = min(n, cfg.max_grasps)
+            for start in cfg.starts:
+                groups.append(Group(name, c, start, tuple(range(n))))
+    return groups
+
+
+def enumerate_cases(cfg: ExperimentConfig) -> list[tuple[str, int, str, int, float]]:
+    """Every acquisition (phantom, configuration, start, grasp index, lift m) of the grid."""
+    return [
+        (g.phantom, g.config, g.start, k, lift)
+        for g in experiment_grid(cfg)
+        for k in g.grasps
+        for lift in cfg.lifts
+    ]
+
+
+# ----------------------------------------------------------------------------- one setup
+@dataclass(frozen=True, eq=False)
+class Setup:
+    """A phantom on the RAB, ready to lift: mesh, truth, obstacle, materials, grasps."""
+
+    group: Group
+    mesh: TetMesh
+    attached: np.ndarray
+    obstacle: Obstacle
+    capsule: Capsule | None
+    reality: Material
+    twin: Material
+    grasped: tuple[np.ndarray, ...]
+    """Per grasp point, the grasped node indices (never attached)."""
+
+
+def grasp_nodes(
+    mesh: TetMesh, attached: np.ndarray, xy, radius: float, min_nodes: int = 3
+) -> np.ndarray:
+    """Free surface nodes within `radius` of the highest surface point above `xy` (at least
+    the `min_nodes` nearest, so that the grasp holds the tissue against rigid motion)."""
+    x = mesh.nodes.astype(np.float64)
+    surf = mesh.surface_nodes[~attached[mesh.surface_nodes]]
+    if surf.size < min_nodes:
+        raise ValueError(f"xy: fewer than {min_nodes} free surface nodes to grasp at {xy}")
+    d = np.linalg.norm(x[surf, :2] - np.asarray(xy, dtype=np.float64), axis=1)
+    near = surf[d <= max(radius, 1.5 * d.min())]
+    top = x[near[np.argmax(x[near, 2])]]
+    dist = np.linalg.norm(x[surf] - top, axis=1)
+    count = max(int((dist <= radius).sum()), min_nodes)
+    return np.sort(surf[np.argsort(dist, kind="stable")[:count]]).astype(np.int32)
+
+
+def make_setup(group: Group, cfg: ExperimentConfig) -> Setup:
+    """Mesh the phantom of `group`, its stitched nodes, obstacle, materials and grasp nodes."""
+    spec = PHANTOMS[group.phantom]
+    pre = group.start == "predeformed"
+    ac = spec.configs[group.config]
+    mesh, attached = phantom(
+        group.phantom, group.config, pre, cfg.edge_length, stitch_radius=cfg.stitch_radius
+    )
+    half = 0.5 * RAB.size + 0.005
+    obstacle = (
+        Obstacle.from_height_function(ac.capsule.height_at, (-half, half, -half, half))
+        if pre
+        else Obstacle.board()
+    )
+    reality = Material(spec.young, cfg.poisson, cfg.density, cfg.reality_model)
+    twin = Material(spec.young, cfg.poisson, cfg.density, cfg.twin_model)
+    grasped = tuple(
+        grasp_nodes(mesh, attached, ac.grasp_points[k], cfg.grasp_radius) for k in group.grasps
+    )
+    return Setup(
+        group, mesh, attached, obstacle, ac.capsule if pre else None, reality, twin, grasped
+    )
+
+
+_GRAVITY = np.array([0.0, 0.0, -9.81])
+
+
+def reality_bcs(setup: Setup, grasp: int, lift: float) -> BoundaryConditions:
+    """The phantom stitched, the grasped nodes of grasp slot `grasp` lifted by `lift` (m),
+    gravity and the board/capsule contact."""
+    return displacement_grasp(
+        setup.mesh,
+        np.flatnonzero(setup.attached),
+        setup.grasped[grasp],
+        (0.0, 0.0, lift),
+        _GRAVITY,
+        obstacle=setup.obstacle,
+    )
+
+
+def twin_bcs(setup: Setup, fixed: np.ndarray, grasp: int, lift: float, gravity: bool):
+    """The twin: `fixed` (N,) bool attachments, the grasp lifted, no board contact."""
+    return displacement_grasp(
+        setup.mesh,
+        np.flatnonzero(fixed),
+        setup.grasped[grasp],
+        (0.0, 0.0, lift),
+        _GRAVITY if gravity else None,
+    )
+
+
+# ----------------------------------------------------------------------------- sensing
+def _psm(port):
+    import torch
+
+    from robots import PSM, base_pose_from_port
+
+    return PSM(
+        base_pose_from_port(port, (0.0, 0.0, 0.0)), device="cpu", dtype=torch.float64, backend="dh"
+    )
+
+
+def tool_points(psm, tip: np.ndarray) -> tuple[list[np.ndarray], bool]:
+    """RCM, wrist and the two (closed) jaw tips of `psm` with its tool tip IK'd onto `tip`.
+
+    The joint-to-geometry mapping is the environment's (`TissueSceneEnv._tool_points`, jaws
+    closed). Where IK fails (target outside the joint limits) the tool is a straight shaft
+    from the RCM to the tip; the second value says whether IK succeeded.
+    """
+    from robots import TOOL_TIP_LENGTH
+
+    res = psm.inverse_kinematics(np.asarray(tip, dtype=np.float64)[None])
+    rcm = np.asarray(psm.rcm_position, dtype=np.float64).reshape(3)
+    if not bool(np.asarray(res.success)[0]):
+        axis = tip - rcm
+        wrist = tip - 0.01 * axis / max(np.linalg.norm(axis), 1e-9)
+        return [rcm, wrist, tip.copy(), tip.copy()], False
+    frames = np.asarray(psm.link_poses(np.asarray(res.q)[:1])[0], dtype=np.float64)
+    wrist, yaw, along = frames[4, :3, 3], frames[6, :3, 3], frames[7, :3, 2]
+    jaw = yaw + TOOL_TIP_LENGTH * along
+    return [frames[0, :3, 3], wrist, jaw, jaw.copy()], True
+
+
+def capsule_mesh(capsule: Capsule, divisions: int = 48):
+    """The snap-fit capsule's surface as a height-field triangle mesh (for the ray caster)."""
+    from dissect_env.sensing import TriangleMesh, quad
+
+    cx, cy = capsule.center
+    half_l, half_w = 0.5 * capsule.length, 0.5 * capsule.width
+    hx, hy = (half_w, half_l) if capsule.axis == "y" else (half_l, half_w)
+    q = quad((cx - hx, cy - hy, 0.0), (2 * hx, 0, 0), (0, 2 * hy, 0), (divisions, divisions))
+    v = q.vertices.astype(np.float64).copy()
+    v[:, 2] = capsule.height_at(v[:, :2]) - 1e-4  # just under the draped phantom's bottom
+    return TriangleMesh(v, q.faces)
+
+
+@dataclass(frozen=True, eq=False)
+class Observation:
+    """What the camera gives for one deformed state."""
+
+    visible: np.ndarray
+    """(N,) bool surface nodes the camera sees (tool, board, capsule and tissue occluding)."""
+    visible_without_tool: np.ndarray
+    """(N,) bool the same with the tool taken out of the scene."""
+    cloud: np.ndarray
+    """(P, 3) float32 tissue points in the board frame (noisy depth when enabled)."""
+    rest_points: np.ndarray
+    """(P, 3) float32 the rest-surface point each cloud point's ray hit (oracle)."""
+    hit_faces: np.ndarray
+    """(P,) int32 the tissue face each cloud point's ray hit."""
+    barycentric: np.ndarray
+    """(P, 3) float32 barycentric coordinates of the hit on that face."""
+    fraction: float
+    ik_ok: bool
+
+
+class Sensor:
+    """The camera, the PSM and a ray-cast scene (board, capsule, tissue, tool) of one setup."""
+
+    def __init__(self, setup: Setup, cfg: ExperimentConfig, device: str = "cpu"):
+        from dissect_env.sensing import Scene, board
+        from robots import default_workspace_camera
+
+        self.setup, self.cfg = setup, cfg
+        self.camera = default_workspace_camera()
+        self.psm = _psm(cfg.port)
+        self.scene = Scene(device)
+        self.scene.set("board", board((RAB.size, RAB.size), RAB.thickness, top=0.0))
+        if setup.capsule is not None:
+            self.scene.set("capsule", capsule_mesh(setup.capsule))
+        self.scene.set("tissue", setup.mesh)
+
+    def observe(self, displacement: np.ndarray, grasp: int, rng, tool: bool = True) -> Observation:
+        """Render the phantom deformed by `displacement` with the tool at grasp slot `grasp`."""
+        from dissect_env.sensing import D435_BASELINE, depth_to_point_cloud, instrument_mesh
+        from dissect_env.sensing.noise import simulate_d435
+
+        mesh = self.setup.mesh
+        x = mesh.nodes + np.asarray(displacement, dtype=np.float32)
+        self.scene.update("tissue", x)
+        if "tool" in self.scene:
+            self.scene.remove("tool")
+        without = self.scene.visible_nodes(self.camera, "tissue")
+        ik_ok = True
+        if tool:
+            tip = x[self.setup.grasped[grasp]].astype(np.float64).mean(axis=0)
+            (rcm, wrist, *jaws), ik_ok = tool_points(self.psm, tip)
+            self.scene.set("tool", instrument_mesh(rcm, wrist, jaws))
+        vis = self.scene.visible_nodes(self.camera, "tissue") if tool else without
+        img = self.scene.render(
+            self.camera, stereo_baseline=D435_BASELINE if self.cfg.noise else None
+        )
+        if self.cfg.noise:
+            depth = simulate_d435(img, self.camera, rng)
+        else:
+            depth = img.depth
+        keep = img.mask("tissue") & self.camera.valid_mask(depth)
+        cloud = depth_to_point_cloud(self.camera, depth, mask=keep, frame=BOARD_POSE)
+        rest, _ = img.surface_values("tissue", mesh.faces, mesh.nodes, mask=keep)
+        v, u = np.nonzero(img.mask("tissue") & keep)
+        return Observation(
+            vis.visible,
+            without.visible,
+            cloud,
+            rest,
+            img.face_id[v, u].astype(np.int32),
+            img.barycentric[v, u].astype(np.float32),
+            vis.fraction,
+            ik_ok,
+        )
+
+
+# ----------------------------------------------------------------------------- correspondence
+@dataclass(frozen=True, eq=False)
+class Correspondence:
+    """Per-node displacement of the visible rest surface, and how each cloud point maps back."""
+
+    visible: np.ndarray
+    """(N,) bool nodes with a displacement (visible or matched surface nodes)."""
+    displacement: np.ndarray
+    """(N, 3) float32 displacement (m) of those nodes, zero elsewhere."""
+    point_weights: tuple[np.ndarray, np.ndarray]
+    """(P, 3) int node indices and (P, 3) weights: cloud point p corresponds to the rest-surface
+    point sum_k w[p, k] X[idx[p, k]] (oracle: the hit face; estimated: one nearest node)."""
+    residual: float = 0.0
+    iterations: int = 0
+
+
+def oracle_correspondence(mesh: TetMesh, displacement: np.ndarray, obs: Observation):
+    """The simulation's own correspondence: the ray caster's visible nodes and their true
+    displacement; each cloud point maps to the surface point its ray hit."""
+    vis = np.asarray(obs.visible, dtype=bool)
+    u = np.where(vis[:, None], np.asarray(displacement, dtype=np.float32), 0.0).astype(np.float32)
+    idx = mesh.faces[obs.hit_faces].astype(np.int64)
+    return Correspondence(vis, u, (idx, obs.barycentric.astype(np.float64)))
+
+
+def registration_available() -> bool:
+    """Whether the estimated mode's registration module can be imported."""
+    try:
+        import dissect_env.sensing.registration  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def estimated_correspondence(
+    mesh: TetMesh, obs: Observation, viewpoint, init_displacement=None, config=None
+) -> Correspondence:
+    """Non-rigid registration of the rest surface to the cloud: matched nodes and their
+    estimated displacement; each cloud point maps to the nearest matched node (registered)."""
+    from scipy.spatial import cKDTree
+
+    from dissect_env.sensing.registration import RegistrationConfig, register_surface
+
+    if config is None:
+        config = RegistrationConfig(viewpoint=tuple(float(v) for v in viewpoint))
+    reg = register_surface(
+        mesh.nodes, mesh.faces, obs.cloud, None, config, init_displacement=init_displacement
+    )
+    matched = np.asarray(reg.matched, dtype=bool) & mesh.surface_mask()
+    u = np.where(matched[:, None], np.asarray(reg.displacement, np.float32), 0.0).astype(np.float32)
+    nodes = np.flatnonzero(matched)
+    if nodes.size == 0:
+        idx = np.zeros((obs.cloud.shape[0], 3), dtype=np.int64)
+        w = np.full((obs.cloud.shape[0], 3), np.nan)
+    else:
+        tree = cKDTree(mesh.nodes[nodes].astype(np.float64) + u[nodes])
+        _, near = tree.query(obs.cloud.astype(np.float64))
+        idx = np.repeat(nodes[near][:, None], 3, axis=1).astype(np.int64)
+        w = np.tile([1.0, 0.0, 0.0], (obs.cloud.shape[0], 1))
+    return Correspondence(matched, u, (idx, w), float(reg.residual), int(reg.iterations))
+
+
+def cloud_error(corr: Correspondence, cloud: np.ndarray, positions: np.ndarray) -> float:
+    """Mean distance (m) between cloud points and the corresponding points at `positions`."""
+    idx, w = corr.point_weights
+    if cloud.shape[0] == 0 or not np.isfinite(w).all():
+        return float("nan")
+    p = np.einsum("pk,pkc->pc", w, np.asarray(positions, np.float64)[idx])
+    return float(np.linalg.norm(cloud.astype(np.float64) - p, axis=1).mean())
+
+
+# ----------------------------------------------------------------------------- one group
+CSV_FIELDS = (
+    "phantom",
+    "config",
+    "start",
+    "grasp",
+    "lift_mm",
+    "mode",
+    "status",
+    "visible_fraction",
+    "visible_nodes",
+    "tool_occluded_nodes",
+    "cloud_points",
+    "ik_ok",
+    "corr_error_mm",
+    "registration_residual_mm",
+    "dsc",
+    "tpr",
+    "predicted_nodes",
+    "contact_nodes",
+    "contact_as_attached",
+    "ave_mm",
+    "ave_same_mm",
+    "ave_raw_mm",
+    "ave_rest_mm",
+    "penetration_mm",
+    "reality_newton",
+    "twin_converged",
+    "same_converged",
+)
+
+
+@dataclass
+class GroupResult:
+    """The records of one group: one dict per (grasp, lift, mode), intersections, figures."""
+
+    key: str
+    records: list[dict] = field(default_factory=list)
+    intersections: list[dict] = field(default_factory=list)
+    figures: list[dict] = field(default_factory=list)
+    seconds: float = 0.0
+
+
+def _case_rng(cfg: ExperimentConfig, group: Group, grasp: int, step: int):
+    g = (PHANTOM_NAMES.index(group.phantom), group.config, STARTS.index(group.start))
+    return np.random.default_rng(np.random.SeedSequence([cfg.seed, *g, grasp, step]))
+
+
+def _grid_scores(pred: np.ndarray, label: np.ndarray) -> tuple[float, float]:
+    return float(dice_score(pred[None], label[None])[0]), float(
+        true_positive_rate(pred[None], label[None])[0]
+    )
+
+
+class _Twin:
+    """Warm-started twin solves along one series (one per attachment source)."""
+
+    def __init__(self, setup: Setup, cfg: ExperimentConfig, device: str):
+        self.setup, self.cfg = setup, cfg
+        self.solver = StaticSolver(setup.mesh, setup.twin, device=device)
+        self.last: dict = {}
+
+    def solve(self, key, fixed: np.ndarray, grasp: int, lift: float, x0=None):
+        bcs = twin_bcs(self.setup, fixed, grasp, lift, self.cfg.twin_gravity)
+        res = self.solver.solve(bcs, x0 if x0 is not None else self.last.get(key))
+        ok = bool(res.converged and np.isfinite(res.displacement).all())
+        if ok:
+            self.last[key] = res
+        return res, ok
+
+
+def run_group(
+    group: Group, cfg: ExperimentConfig, predictor, modes: tuple[str, ...], device: str = "cpu"
+) -> GroupResult:
+    """Lift every grasp of `group` through every lift; sense, correspond, predict, score."""
+    t0 = time.perf_counter()
+    setup = make_setup(group, cfg)
+    mesh = setup.mesh
+    sensor = Sensor(setup, cfg, device)
+    reality = StaticSolver(mesh, setup.reality, device=device)
+    twin = _Twin(setup, cfg, device)
+    grid = predictor.grid
+    label = label_grid(mesh, setup.attached, grid).astype(bool)
+    surface = mesh.surface_mask()
+    out = GroupResult(group.key)
+    inter_lift = cfg.intersection_lift
+    at_inter: dict[str, list] = {m: [] for m in modes}
+    for slot, k in enumerate(group.grasps):
+        grasped = setup.grasped[slot]
+        base = {"phantom": group.phantom, "config": group.config, "start": group.start, "grasp": k}
+        # At rest the phantom lies on its support (board or capsule), whose shape it was meshed
+        # in: gravity only presses it on, so the rest state is the undeformed mesh.
+        prev = None
+        rest_obs = sensor.observe(np.zeros_like(mesh.nodes), slot, _case_rng(cfg, group, k, 0))
+        ave_rest, prev_reg = {}, {}
+        for mode in modes:
+            if mode == "oracle":
+                c = oracle_correspondence(mesh, np.zeros_like(mesh.nodes), rest_obs)
+            else:
+                c = estimated_correspondence(mesh, rest_obs, sensor.camera.position)
+                prev_reg[mode] = c.displacement
+            ave_rest[mode] = cloud_error(c, rest_obs.cloud, mesh.nodes)
+        failed_at = None
+        for step, lift in enumerate(cfg.lifts, start=1):
+            lift_mm = round(lift * 1e3, 3)
+            if failed_at is not None:
+                for mode in modes:
+                    out.records.append(
+                        {**base, "lift_mm": lift_mm, "mode": mode, "status": "not_reached"}
+                    )
+                continue
+            res = reality.solve(reality_bcs(setup, slot, lift), prev)
+            if not res.converged and prev is not None:  # once more from rest
+                res = reality.solve(reality_bcs(setup, slot, lift))
+            if not (res.converged and np.isfinite(res.displacement).all()):
+                failed_at = lift
+                for mode in modes:
+                    out.records.append(
+                        {
+                            **base,
+                            "lift_mm": lift_mm,
+                            "mode": mode,
+                            "status": "reality_not_converged",
+                            "reality_newton": res.newton_iterations,
+                        }
+                    )
+                continue
+            prev = res
+            truth = np.asarray(res.displacement, dtype=np.float32)
+            obs = sensor.observe(truth, slot, _case_rng(cfg, group, k, step))
+            same, same_ok = twin.solve(("same", slot), setup.attached, slot, lift)
+            cf = np.zeros(mesh.num_nodes) if res.contact_force is None else res.contact_force
+            contact = (np.linalg.norm(cf, axis=1) > 0) & ~setup.attached
+            contact[grasped] = False
+            for mode in modes:
+                rec = {
+                    **base,
+                    "lift_mm": lift_mm,
+                    "mode": mode,
+                    "status": "ok",
+                    "visible_fraction": obs.fraction,
+                    "visible_nodes": int(obs.visible.sum()),
+                    "tool_occluded_nodes": int((obs.visible_without_tool & ~obs.visible).sum()),
+                    "cloud_points": int(obs.cloud.shape[0]),
+                    "ik_ok": obs.ik_ok,
+                    "penetration_mm": res.penetration * 1e3,
+                    "reality_newton": res.newton_iterations,
+                    "contact_nodes": int(contact.sum()),
+                }
+                if mode == "oracle":
+                    corr = oracle_correspondence(mesh, truth, obs)
+                else:
+                    corr = estimated_correspondence(
+                        mesh, obs, sensor.camera.position, prev_reg.get(mode)
+                    )
+                    prev_reg[mode] = corr.displacement
+                    rec["registration_residual_mm"] = corr.residual * 1e3
+                m = corr.visible
+                rec["corr_error_mm"] = (
+                    float(np.linalg.norm(corr.displacement[m] - truth[m], axis=1).mean() * 1e3)
+                    if m.any()
+                    else float("nan")
+                )
+                if not m.any():
+                    rec["status"] = "nothing_matched"
+                pred = predictor.predict(mesh, m & surface, corr.displacement)
+                pred_grid = pred.grid >= cfg.threshold
+                fixed = pred.attached_nodes(cfg.threshold, mesh)
+                rec["dsc"], rec["tpr"] = _grid_scores(pred_grid, label)
+                rec["predicted_nodes"] = int(fixed.sum())
+                rec["contact_as_attached"] = (
+                    float(fixed[contact].mean()) if contact.any() else float("nan")
+                )
+                tw, tw_ok = twin.solve(("pred", mode, slot), fixed, slot, lift)
+                rec["twin_converged"], rec["same_converged"] = tw_ok, same_ok
+                raw = (
+                    cloud_error(corr, obs.cloud, mesh.nodes + tw.displacement) if tw_ok else np.nan
+                )
+                raw_same = (
+                    cloud_error(corr, obs.cloud, mesh.nodes + same.displacement)
+                    if same_ok
+                    else np.nan
+                )
+                rec["ave_raw_mm"] = raw * 1e3
+                rec["ave_rest_mm"] = ave_rest[mode] * 1e3
+                rec["ave_mm"] = (raw - ave_rest[mode]) * 1e3
+                rec["ave_same_mm"] = (raw_same - ave_rest[mode]) * 1e3
+                if rec["status"] == "ok" and not (tw_ok and same_ok):
+                    rec["status"] = "twin_not_converged"
+                out.records.append(rec)
+                if abs(lift - inter_lift) < 1e-9:
+                    at_inter[mode].append(
+                        {
+                            "slot": slot,
+                            "grid": pred_grid,
+                            "fixed": fixed,
+                            "corr": corr,
+                            "cloud": obs.cloud,
+                            "ave_rest": ave_rest[mode],
+                            "x0": tw if tw_ok else None,
+                        }
+                    )
+                    if slot == 0 and mode == modes[0]:
+                        out.figures.append(
+                            _figure_payload(
+                                group,
+                                setup,
+                                k,
+                                lift,
+                                rest_obs,
+                                obs,
+                                pred_grid,
+                                label,
+                                grid,
+                                tw.displacement if tw_ok else None,
+                                same.displacement if same_ok else None,
+                                rec,
+                            )
+                        )
+    for mode in modes:
+        out.intersections.append(
+            _intersection(group, setup, twin, label, mode, at_inter[mode], inter_lift)
+        )
+    out.seconds = time.perf_counter() - t0
+    return out
+
+
+def _intersection(group, setup, twin, label, mode, items, lift) -> dict:
+    """The Grasp row sample of one group and mode: intersection of its 4 cm predictions."""
+    rec = {
+        "phantom": group.phantom,
+        "config": group.config,
+        "start": group.start,
+        "mode": mode,
+        "grasps": len(items),
+        "lift_mm": round(lift * 1e3, 3),
+    }
+    if len(items) < 2:
+        rec["status"] = f"needs >= 2 grasps at {lift * 1e3:.0f} mm, have {len(items)}"
+        return rec
+    g = np.logical_and.reduce([it["grid"] for it in items])
+    fixed = np.logical_and.reduce([it["fixed"] for it in items])
+    rec["dsc"], rec["tpr"] = _grid_scores(g, label)
+    errs, failed, first = [], 0, None
+    for it in items:
+        res, ok = twin.solve(("inter", mode, it["slot"]), fixed, it["slot"], lift, it["x0"])
+        if not ok:
+            failed += 1
+            continue
+        raw = cloud_error(it["corr"], it["cloud"], setup.mesh.nodes + res.displacement)
+        errs.append(raw - it["ave_rest"])
+        if first is None:
+            first = (it["cloud"], res.displacement)
+    rec["twin_failed"] = failed
+    rec["ave_mm"] = float(np.mean(errs) * 1e3) if errs else float("nan")
+    rec["status"] = "ok" if not failed else "twin_not_converged"
+    rec["_figure"] = {
+        "count": np.sum([it["grid"] for it in items], axis=0).astype(np.int16),
+        "grid": g,
+        "cloud": None if first is None else first[0],
+        "twin": None if first is None else first[1],
+    }
+    return rec
+
+
+def _figure_payload(
+    group, setup, grasp, lift, rest_obs, obs, pred_grid, label, grid, tw, same, rec
+):
+    from banet.voxelize import voxelize
+
+    mesh = setup.mesh
+    sdf = voxelize(mesh, np.zeros_like(mesh.nodes), np.zeros(mesh.num_nodes, bool), grid)[0]
+    return {
+        "title": f"{group.phantom} c{group.config} {group.start}, grasp {grasp}, "
+        f"lift {lift * 1e3:.0f} mm",
+        "key": group.key,
+        "inside": sdf < grid.voxel_size,
+        "label": label,
+        "pred": pred_grid,
+        "cloud": obs.cloud,
+        "nodes": mesh.nodes,
+        "tets": mesh.tets,
+        "twin": tw,
+        "same": same,
+        "grasp_xy": np.asarray(PHANTOMS[group.phantom].configs[group.config].grasp_points[grasp]),
+        "dsc": rec.get("dsc"),
+        "tpr": rec.get("tpr"),
+        "ave": rec.get("ave_mm"),
+    }
+
+
+# ----------------------------------------------------------------------------- the whole grid
+_WORKER: dict = {}
+
+
+def make_predictor(weights, random_weights: bool, device: str, seed: int = 0):
+    """The BA-Net predictor: `weights` (a file), the shipped weights (None), or, with
+    `random_weights`, an untrained default network (numbers are then meaningless)."""
+    from banet.predict import AttachmentPredictor
+
+    if random_weights and weights is not None:
+        raise ValueError("weights: give either a weights file or random_weights, not both")
+    if random_weights:
+        weights = _random_weights_file(seed)
+    return AttachmentPredictor.from_pretrained(weights, device=device), weights
+
+
+def _random_weights_file(seed: int) -> str:
+    import torch
+
+    from banet.model import UNet, UNetConfig, save_weights
+
+    torch.manual_seed(seed)
+    path = Path(tempfile.mkdtemp(prefix="banet-random-")) / "random.pt"
+    save_weights(UNet(UNetConfig()), path)
+    return str(path)
+
+
+def _init_worker(weights: str, device: str, threads: int) -> None:
+    import torch
+
+    from banet.predict import AttachmentPredictor
+
+    torch.set_num_threads(threads)
+    _WORKER["predictor"] = AttachmentPredictor.from_pretrained(weights, device=device)
+
+
+def _group_task(args) -> GroupResult:
+    group, cfg, modes, device = args
+    return run_group(group, cfg, _WORKER["predictor"], modes, device)
+
+
+@dataclass
+class ExperimentResult:
+    """Everything a report needs."""
+
+    config: ExperimentConfig
+    modes: tuple[str, ...]
+    groups: list[GroupResult]
+    seconds: float
+    weights: str
+    random_weights: bool
+    workers: int
+    quick: bool = False
+
+    @property
+    def records(self) -> list[dict]:
+        return [r for g in self.groups for r in g.records]
+
+    @property
+    def intersections(self) -> list[dict]:
+        return [r for g in self.groups for r in g.intersections]
+
+
+def check_modes(mode: str) -> tuple[str, ...]:
+    """Modes "oracle", "estimated" or "both" -> the modes to run; the estimated mode needs the
+    registration module, checked here before any work."""
+    if mode not in (*MODES, "both"):
+        raise ValueError(f"mode: expected one of {(*MODES, 'both')}, got {mode!r}")
+    modes = MODES if mode == "both" else (mode,)
+    if "estimated" in modes and not registration_available():
+        raise ValueError(
+            "mode: 'estimated' needs dissect_env.sensing.registration, which cannot be "
+            "imported here; run with --mode oracle"
+        )
+    return modes
+
+
+def run_experiment(
+    cfg: ExperimentConfig,
+    weights: str | os.PathLike | None = None,
+    random_weights: bool = False,
+    mode: str = "both",
+    device: str = "cpu",
+    workers: int = 1,
+    progress: bool = True,
+    quick: bool = False,
+) -> ExperimentResult:
+    """Run the grid of `cfg`; one task per (phantom, configuration, start)."""
+    from tqdm import tqdm
+
+    if not isinstance(cfg, ExperimentConfig):
+        raise ValueError(f"cfg: expected an ExperimentConfig, got {type(cfg).__name__}")
+    if not (isinstance(workers, int) and workers >= 1):
+        raise ValueError(f"workers: expected an integer >= 1, got {workers!r}")
+    if device not in ("cpu", "cuda"):
+        raise ValueError(f"device: expected 'cpu' or 'cuda', got {device!r}")
+    modes = check_modes(mode)
+    start = time.perf_counter()
+    predictor, path = make_predictor(
+        None if weights is None else str(weights), random_weights, device, cfg.seed
+    )
+    groups = experiment_grid(cfg)
+    workers = min(workers, len(groups))
+    tasks = [(g, cfg, modes, device) for g in groups]
+    if workers == 1:
+        results = [
+            run_group(g, cfg, predictor, modes, device)
+            for g in tqdm(groups, desc="phantoms", disable=not progress)
+        ]
+    else:
+        from banet.predict import shipped_weights_path
+
+        path = str(shipped_weights_path()) if path is None else path
+        threads = max(1, (os.cpu_count() or 1) // workers)
+        with mp.get_context("spawn").Pool(
+            workers, initializer=_init_worker, initargs=(path, device, threads)
+        ) as pool:
+            results = list(
+                tqdm(
+                    pool.imap(_group_task, tasks),
+                    total=len(tasks),
+                    desc="phantoms",
+                    disable=not progress,
+                )
+            )
+    return ExperimentResult(
+        cfg,
+        modes,
+        results,
+        time.perf_counter() - start,
+        "random (untrained)" if random_weights else str(path or "shipped"),
+        random_weights,
+        workers,
+        quick,
+    )
+
+
+# ----------------------------------------------------------------------------- report
+ROWS = (
+    "Circle",
+    "Clover",
+    "Rectangle",
+    "Drop",
+    "Lift 2cm",
+    "Lift 4cm",
+    "Lift 6cm",
+    "Flat",
+    "Pre-deformed",
+)
+
+
+def _row_filter(row: str):
+    if row.lower() in PHANTOMS:
+        return lambda r: r["phantom"] == row.lower()
+    if row.startswith("Lift "):
+        mm = float(row[5:-2]) * 10.0
+        return lambda r: abs(r["lift_mm"] - mm) < 1e-6
+    if row == "Flat":
+        return lambda r: r["start"] == "flat"
+    return lambda r: r["start"] == "predeformed"
+
+
+def _stat(values, fmt: str, scale: float = 1.0) -> str:
+    v = np.asarray([x for x in values if x is not None], dtype=np.float64) * scale
+    v = v[np.isfinite(v)]
+    if v.size == 0:
+        return "n/a"
+    q = np.percentile(v, [50, 25, 75])
+    return f"{q[0]:{fmt}} ({q[1]:{fmt}}-{q[2]:{fmt}})"
+
+
+def _median(values, scale: float = 1.0) -> float:
+    v = np.asarray([x for x in values if x is not None], dtype=np.float64) * scale
+    v = v[np.isfinite(v)]
+    return float(np.median(v)) if v.size else float("nan")
+
+
+def table_rows(result: ExperimentResult, mode: str) -> dict[str, dict[str, str]]:
+    """Table II rows of one correspondence mode: metric strings and counts."""
+    recs = [r for r in result.records if r["mode"] == mode]
+    rows: dict[str, dict[str, str]] = {}
+    for row in ROWS:
+        sel = [r for r in recs if _row_filter(row)(r)]
+        scored = [r for r in sel if "dsc" in r]
+        rows[row] = {
+            "DSC": _stat([r["dsc"] for r in scored], ".2f"),
+            "TPR [%]": _stat([r["tpr"] for r in scored], ".1f", 100.0),
+            "AVE [mm]": _stat([r.get("ave_mm") for r in scored], ".1f"),
+            "AVE Same [mm]": _stat([r.get("ave_same_mm") for r in scored], ".1f"),
+            "#samples": str(len(scored)),
+            "lifts failed": str(sum(r["status"] == "reality_not_converged" for r in sel)),
+            "not reached": str(sum(r["status"] == "not_reached" for r in sel)),
+            "twin failed": str(sum(r["status"] == "twin_not_converged" for r in sel)),
+            "contact as attached [%]": _stat(
+                [r.get("contact_as_attached") for r in scored], ".0f", 100.0
+            ),
+            "corr. error [mm]": _stat([r.get("corr_error_mm") for r in scored], ".1f"),
+            "visible [%]": _stat([r.get("visible_fraction") for r in scored], ".0f", 100.0),
+        }
+    inter = [r for r in result.intersections if r["mode"] == mode and "dsc" in r]
+    rows["Grasp"] = {
+        "DSC": _stat([r["dsc"] for r in inter], ".2f"),
+        "TPR [%]": _stat([r["tpr"] for r in inter], ".1f", 100.0),
+        "AVE [mm]": _stat([r.get("ave_mm") for r in inter], ".1f"),
+        "AVE Same [mm]": "-",
+        "#samples": str(len(inter)),
+        "lifts failed": "-",
+        "not reached": "-",
+        "twin failed": str(sum(r.get("twin_failed", 0) for r in inter)),
+        "contact as attached [%]": "-",
+        "corr. error [mm]": "-",
+        "visible [%]": "-",
+    }
+    return rows
+
+
+def done_when(result: ExperimentResult, mode: str) -> list[str]:
+    """The issue's bar: each phantom's median TPR >= the paper's lowest (62.8 %)."""
+    lines = []
+    for name in result.config.phantoms:
+        tpr = _median(
+            [
+                r["tpr"]
+                for r in result.records
+                if r["mode"] == mode and r["phantom"] == name and "tpr" in r
+            ],
+            100.0,
+        )
+        if not np.isfinite(tpr):
+            lines.append(f"- {name}: no scored acquisition")
+        elif tpr >= PAPER_LOWEST_TPR:
+            lines.append(f"- {name}: median TPR {tpr:.1f} % >= {PAPER_LOWEST_TPR} % (met)")
+        else:
+            cause = (
+                "untrained random weights"
+                if result.random_weights
+                else "see contact-as-attached and correspondence error columns"
+            )
+            lines.append(
+                f"- {name}: median TPR {tpr:.1f} % < {PAPER_LOWEST_TPR} % "
+                f"(gap {PAPER_LOWEST_TPR - tpr:.1f} points; cause: {cause})"
+            )
+    return lines
+
+
+_COLUMNS = (
+    "DSC",
+    "TPR [%]",
+    "AVE [mm]",
+    "AVE Same [mm]",
+    "#samples",
+    "lifts failed",
+    "not reached",
+    "twin failed",
+    "contact as attached [%]",
+    "corr. error [mm]",
+    "visible [%]",
+)
+
+
+def markdown_report(result: ExperimentResult) -> str:
+    """Table II per correspondence mode, the paper's values beside ours, and the done-when."""
+    cfg = result.config
+    n_cases = len(enumerate_cases(cfg))
+    lines = []
+    if result.random_weights:
+        lines += [
+            "> **WARNING: RANDOM (UNTRAINED) WEIGHTS. Every DSC, TPR and AVE below is "
+            "meaningless; this run only shows that the pipeline works.**",
+            "",
+        ]
+    lines += [
+        "### BA-Net on the simulated phantom experiment (paper Table II)",
+        "",
+        f"{'Quick subset' if result.quick else 'Grid'}: {len(cfg.phantoms)} phantoms x "
+        f"{len(cfg.configs)} configurations x "
+        f"{'all' if cfg.max_grasps is None else f'<= {cfg.max_grasps}'} grasp points x "
+        f"{len(cfg.lifts)} lifts ({cfg.lift_step * 1e3:.0f}-{cfg.max_lift * 1e3:.0f} mm) x "
+        f"{len(cfg.starts)} starts = {n_cases} acquisitions per mode; "
+        f"{result.seconds:.1f} s with {result.workers} worker(s). Weights: {result.weights}.",
+        f"Reality: {cfg.reality_model}, board/capsule contact, gravity; twin: {cfg.twin_model}, "
+        f"no board{', gravity' if cfg.twin_gravity else ''}. "
+        f"Depth noise: {'D435 model' if cfg.noise else 'none'}. Median (25th-75th percentile).",
+        "AVE = mean cloud-to-twin error minus the same at rest (module docstring).",
+        "",
+    ]
+    for mode in result.modes:
+        rows = table_rows(result, mode)
+        lines += [
+            f"#### Correspondence: {mode}",
+            "",
+            "| | " + " | ".join(_COLUMNS) + " | paper DSC | paper TPR [%] | paper AVE [mm] | "
+            "paper AVE Same [mm] | paper #samples |",
+            "|---" * (len(_COLUMNS) + 6) + "|",
+        ]
+        for name, r in rows.items():
+            p = PAPER_TABLE_II[name]
+            lines.append(
+                f"| {name} | " + " | ".join(r[c] for c in _COLUMNS) + " | " + " | ".join(p) + " |"
+            )
+        lines += ["", "Done-when (median TPR per phantom >= the paper's lowest, 62.8 %):"]
+        lines += done_when(result, mode)
+        lines.append("")
+    return "\n".join(lines) + "\n"
+
+
+def csv_text(result: ExperimentResult) -> str:
+    """One line per (phantom, configuration, start, grasp, lift, mode); empty = not computed."""
+    lines = [",".join(CSV_FIELDS)]
+    for r in result.records:
+        vals = []
+        for f in CSV_FIELDS:
+            v = r.get(f, "")
+            vals.append(f"{v:.5g}" if isinstance(v, float) else str(v))
+        lines.append(",".join(vals))
+    return "\n".join(lines) + "\n"
+
+
+def _render_png(fig) -> bytes:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=80)
+    return buf.getvalue()
+
+
+def draw_figures(result: ExperimentResult, count: int = 3) -> tuple[bytes | None, bytes | None]:
+    """PNG bytes in the style of Fig. 5 (per-case predictions) and Fig. 6 (intersection of
+    the grasp points' predictions), for up to `count` groups; None where nothing to draw."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from dissect_env.viz import draw_surface
+
+    payloads = [f for g in result.groups for f in g.figures][:count]
+    by_key = {f["key"]: f for g in result.groups for f in g.figures}
+    inters = [
+        (r, by_key[f"{r['phantom']}-c{r['config']}-{r['start']}"])
+        for r in result.intersections
+        if r["mode"] == result.modes[0]
+        and "_figure" in r
+        and f"{r['phantom']}-c{r['config']}-{r['start']}" in by_key
+    ][:count]
+    out: list[bytes | None] = []
+    for kind, items in (("fig5", payloads), ("fig6", inters)):
+        if not items:
+            out.append(None)
+            continue
+        fig = plt.figure(figsize=(4.2 * len(items), 8.4))
+        for c, item in enumerate(items):
+            if kind == "fig5":
+                f = item
+                cells = [
+                    (f["inside"] & ~f["label"] & ~f["pred"], (0.45, 0.6, 0.95, 0.05), 3),
+                    (f["label"], (0.9, 0.1, 0.1, 0.8), 8),
+                    (f["pred"], (1.0, 0.85, 0.0, 0.5), 8),
+                ]
+                title = (
+                    f"{f['title']}\nDSC {f['dsc']:.2f} TPR {100 * f['tpr']:.0f} % "
+                    f"AVE {f['ave']:.1f} mm"
+                )
+                cloud, twin, same = f["cloud"], f["twin"], f["same"]
+            else:
+                r, f = item
+                fi = r["_figure"]
+                n = max(int(fi["count"].max()), 1)
+                cells = [
+                    (f["inside"] & ~f["label"], (0.45, 0.6, 0.95, 0.05), 3),
+                    (f["label"], (0.9, 0.1, 0.1, 0.8), 8),
+                ]
+                for k in range(1, n + 1):
+                    shade = 0.3 + 0.7 * k / n
+                    cells.append(
+                        (fi["count"] == k, (1.0, 0.85 * shade, 0.0, 0.25 + 0.5 * k / n), 8)
+                    )
+                title = (
+                    f"{f['key']}: intersection of {r['grasps']} grasps at "
+                    f"{r['lift_mm']:.0f} mm\nDSC {r['dsc']:.2f} TPR {100 * r['tpr']:.0f} %"
+                )
+                cloud, twin, same = fi["cloud"], fi["twin"], None
+            ax = fig.add_subplot(2, len(items), c + 1, projection="3d")
+            for mask, colour, size in cells:
+                ijk = np.argwhere(mask)
+                if ijk.size:
+                    ax.scatter(*ijk.T, s=size, color=colour, depthshade=False)
+            occupied = np.argwhere(f["inside"] | f["label"])
+            if occupied.size:  # equal axes: the phantom is a thin plate of cells
+                mid, half = occupied.mean(axis=0), 0.5 * np.ptp(occupied, axis=0).max() + 1
+                for setter, m in zip((ax.set_xlim, ax.set_ylim, ax.set_zlim), mid, strict=True):
+                    setter(m - half, m + half)
+                ax.set_box_aspect((1, 1, 1))
+            ax.set_title(title, fontsize=8)
+            ax = fig.add_subplot(2, len(items), len(items) + c + 1, projection="3d")
+            mesh = TetMesh.from_arrays(f["nodes"], f["tets"])
+            for u, colour in ((twin, (1.0, 0.6, 0.2)), (same, (0.3, 0.8, 0.3))):
+                if u is not None:
+                    draw_surface(ax, mesh, mesh.nodes + u, color=colour, alpha=0.4)
+            if cloud is not None and len(cloud):
+                pts = cloud[:: max(1, len(cloud) // 1500)] * 1e3
+                ax.scatter(*pts.T, s=1, color=(0.85, 0.1, 0.1))
+            ax.set_title("cloud (red), twin with predicted (orange) / true (green) BCs", fontsize=8)
+        fig.tight_layout()
+        out.append(_render_png(fig))
+        plt.close(fig)
+    return out[0], out[1]
+
+
+def write_outputs(result: ExperimentResult, out: str | os.PathLike, figure_count: int = 3):
+    """table2.md, cases.csv, intersections.csv, fig5.png and fig6.png under `out`, atomically;
+    returns the paths written."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = [out / "table2.md", out / "cases.csv", out / "intersections.csv"]
+    atomic_write_text(paths[0], markdown_report(result))
+    atomic_write_text(paths[1], csv_text(result))
+    fields = (
+        "phantom",
+        "config",
+        "start",
+        "mode",
+        "grasps",
+        "lift_mm",
+        "status",
+        "dsc",
+        "tpr",
+        "ave_mm",
+        "twin_failed",
+    )
+    lines = [",".join(fields)]
+    for r in result.intersections:
+        v = [r.get(f, "") for f in fields]
+        lines.append(",".join(f"{x:.5g}" if isinstance(x, float) else str(x) for x in v))
+    atomic_write_text(paths[2], "\n".join(lines) + "\n")
+    if figure_count > 0:
+        for name, png in zip(
+            ("fig5.png", "fig6.png"), draw_figures(result, figure_count), strict=True
+        ):
+            if png is not None:
+                atomic_write_bytes(out / name, png)
+                paths.append(out / name)
+    return paths
+
+
+def runtime_summary(result: ExperimentResult) -> str:
+    """Measured runtime, and the full grid's extrapolated from the per-acquisition time."""
+    n = len(enumerate_cases(result.config))
+    full = len(enumerate_cases(ExperimentConfig()))
+    per = result.seconds / max(n, 1)
+    label = "quick subset" if result.quick else "grid"
+    text = (
+        f"banet phantoms: {label} of {n} acquisitions x {len(result.modes)} mode(s) took "
+        f"{result.seconds:.1f} s with {result.workers} worker(s) ({per:.2f} s per acquisition)"
+    )
+    if n != full:
+        text += f"; the full grid ({full} acquisitions) would take about {per * full / 60:.0f} min"
+    return text
