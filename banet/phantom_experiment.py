@@ -371,11 +371,11 @@ def _psm(port):
 def tool_points(psm, tip: np.ndarray) -> tuple[list[np.ndarray], bool]:
     """RCM, wrist and the two (closed) jaw tips of `psm` with its tool tip IK'd onto `tip`.
 
-    The joint-to-geometry mapping is the environment's (`TissueSceneEnv._tool_points`, jaws
-    closed). Where IK fails (target outside the joint limits) the tool is a straight shaft
-    from the RCM to the tip; the second value says whether IK succeeded.
+    The geometry is `robots.tool_points` with the jaws closed, as the environment draws it.
+    Where IK fails (target outside the joint limits) the tool is a straight shaft from the RCM
+    to the tip; the second value says whether IK succeeded.
     """
-    from robots import TOOL_TIP_LENGTH
+    import robots
 
     res = psm.inverse_kinematics(np.asarray(tip, dtype=np.float64)[None])
     rcm = np.asarray(psm.rcm_position, dtype=np.float64).reshape(3)
@@ -383,10 +383,7 @@ def tool_points(psm, tip: np.ndarray) -> tuple[list[np.ndarray], bool]:
         axis = tip - rcm
         wrist = tip - 0.01 * axis / max(np.linalg.norm(axis), 1e-9)
         return [rcm, wrist, tip.copy(), tip.copy()], False
-    frames = np.asarray(psm.link_poses(np.asarray(res.q)[:1])[0], dtype=np.float64)
-    wrist, yaw, along = frames[4, :3, 3], frames[6, :3, 3], frames[7, :3, 2]
-    jaw = yaw + TOOL_TIP_LENGTH * along
-    return [frames[0, :3, 3], wrist, jaw, jaw.copy()], True
+    return robots.tool_points(psm.link_poses(np.asarray(res.q)[:1])[0]), True
 
 
 def capsule_mesh(capsule: Capsule, divisions: int = 48):

@@ -16,7 +16,14 @@ from robots.camera import (
 )
 from robots.dh import JAW_LIMITS, PSM_DH, TOOL_TIP_LENGTH, DHJoint, dh_forward_kinematics
 from robots.ik import IKResult
-from robots.psm import JOINT_NAMES, NUM_JOINTS, PSM, VelocityLimits, base_pose_from_port
+from robots.psm import (
+    JOINT_NAMES,
+    NUM_JOINTS,
+    PSM,
+    VelocityLimits,
+    base_pose_from_port,
+    tool_points,
+)
 from robots.psm_urdf import psm_urdf_path, psm_urdf_string
 
 __all__ = [
@@ -38,4 +45,5 @@ __all__ = [
     "dh_forward_kinematics",
     "psm_urdf_path",
     "psm_urdf_string",
+    "tool_points",
 ]

@@ -24,7 +24,7 @@ import numpy as np
 import pytorch_kinematics as pk
 import torch
 
-from robots.dh import JAW_LIMITS, JAW_SPEED, PRISMATIC, PSM_DH, dh_frames
+from robots.dh import JAW_LIMITS, JAW_SPEED, PRISMATIC, PSM_DH, TOOL_TIP_LENGTH, dh_frames
 from robots.ik import IKResult, closed_form_seed, solve_dls
 from robots.psm_urdf import BASE_LINK, LINK_NAMES, TOOL_TIP_LINK, psm_urdf_path
 from robots.se3 import axis_angle_matrix, check_rigid, rotvec
@@ -85,6 +85,26 @@ def base_pose_from_port(rcm, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
     pose[:3, :3] = np.stack((x, np.cross(z, x), z), axis=1)
     pose[:3, 3] = rcm
     return pose.astype(np.float32)
+
+
+def tool_points(frames, jaw_angle: float = 0.0) -> list[np.ndarray]:
+    """RCM, wrist and the two jaw tips (each (3,), base frame of `frames`) of one arm.
+
+    `frames` are the (8, 4, 4) link poses of `PSM.link_poses` for one configuration; the jaws
+    open symmetrically by `jaw_angle` (rad) about the tool's z axis in its y-z plane. These four
+    points are all the ray caster needs to draw the instrument's shaft and jaws.
+    """
+    f = np.asarray(frames, dtype=np.float64)
+    if f.shape != (8, 4, 4):
+        raise ValueError(f"frames: expected (8, 4, 4) link poses of one arm, got {f.shape}")
+    rcm, wrist, yaw, tip = f[0, :3, 3], f[4, :3, 3], f[6, :3, 3], f[7]
+    half = 0.5 * float(jaw_angle)
+    along, across = tip[:3, 2], tip[:3, 1]
+    jaws = [
+        yaw + TOOL_TIP_LENGTH * (math.cos(half) * along + s * math.sin(half) * across)
+        for s in (1.0, -1.0)
+    ]
+    return [rcm.copy(), wrist.copy(), *jaws]
 
 
 def _finite_vector(v, name: str) -> np.ndarray:

@@ -45,7 +45,7 @@ from dissect_env.envs.geometry import point_surface_distance
 from dissect_env.sensing import Scene, board, instrument_mesh
 from dissect_env.sim import BoundaryConditions, Material, SolveResult, SolverOptions, StaticSolver
 from dissect_env.tissue import TetMesh
-from robots import PSM, TOOL_TIP_LENGTH, Camera, base_pose_from_port
+from robots import PSM, Camera, base_pose_from_port, tool_points
 from robots.camera import CameraIntrinsics, D435_DEPTH_848x480
 
 Vec3 = tuple[float, float, float]
@@ -452,14 +452,7 @@ class TissueSceneEnv(gym.Env):
         """RCM, wrist and the two jaw tips (world, m) from the arm's frames (B=1 link poses)."""
         if frames is None or self._frames_q is None or not np.array_equal(self._frames_q, self.q):
             frames = np.asarray(self.psm.link_poses(self.q[None])[0], dtype=np.float64)
-        rcm, wrist, yaw, tip = frames[0, :3, 3], frames[4, :3, 3], frames[6, :3, 3], frames[7]
-        half = 0.5 * self.jaw_angle
-        along, across = tip[:3, 2], tip[:3, 1]
-        jaws = [
-            yaw + TOOL_TIP_LENGTH * (math.cos(half) * along + s * math.sin(half) * across)
-            for s in (1.0, -1.0)
-        ]
-        return [rcm, wrist, *jaws]
+        return tool_points(frames, self.jaw_angle)
 
     def _tool_mesh(self):
         """The instrument's triangle mesh (shaft and jaws) at the current joints."""
