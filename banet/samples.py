@@ -1,6 +1,7 @@
 """One BA-Net training sample, simulated end to end as in the paper's Section III-A.
 
-A random tissue; an attachment region of 5-50 % of the surface nodes (Eq. 1); a material with
+A random tissue; an attachment region of 5-50 % of the lowest surface's nodes (Eq. 1, see
+`SampleConfig.attachment_side`); a material with
 E in 3-30 kPa and Poisson's ratio in 0.40-0.45; a grasp at a random surface point of the
 free part (surface nodes within 4-10 mm) pulled by a force of random magnitude and direction; a
 static solve; a visible part of 10-100 % of the deformed surface (Eq. 1 on the deformed
@@ -54,6 +55,12 @@ class SampleConfig:
 
     tissue: TissueConfig = field(default_factory=TissueConfig)
     attached_fraction: Range = (0.05, 0.50)
+    attachment_side: str = "bottom"
+    """Where the attachments lie. "bottom": a region of `attached_fraction` of the lowest
+    surface's nodes (a flap lies on the anatomy beneath it); this is the reading of III-A that
+    reproduces Table I's *All* baseline (fixing the lowest surface: TPR 93 %, DSC 0.42, i.e.
+    attachments inside the lowest surface, covering about a quarter of it). "any": a region of
+    that share of all surface nodes around any surface node (half of them on top)."""
     visible_fraction: Range = (0.10, 1.00)
     young: Range = (3e3, 30e3)
     poisson: Range = (0.40, 0.45)
@@ -63,7 +70,7 @@ class SampleConfig:
     """Newton budget of a solve; a sample that needs more is dropped (fails fast)."""
     grasp_radius: Range = (0.004, 0.010)
     min_grasped_nodes: int = 3
-    target_displacement: Range = (0.009, 0.072)
+    target_displacement: Range = (0.012, 0.100)
     """Linearized displacement of the grasp centre that sets the force magnitude, metres."""
     force_cone: float = np.pi / 3
     min_attached_distance: float = 0.006
@@ -78,6 +85,10 @@ class SampleConfig:
             lo, hi = getattr(self, name)
             if not 0 < lo <= hi:
                 raise ValueError(f"{name}: expected a positive range, got {(lo, hi)}")
+        if self.attachment_side not in ("bottom", "any"):
+            raise ValueError(
+                f"attachment_side: expected 'bottom' or 'any', got {self.attachment_side!r}"
+            )
         if not 0 <= self.force_cone <= np.pi / 2:
             raise ValueError(f"force_cone: expected an angle in [0, pi/2], got {self.force_cone}")
 
@@ -127,7 +138,8 @@ def simulate_grasp(
     """Tissue, attachments, material, grasp and the force-driven static solve."""
     mesh = generate_tissue(config.tissue, rng)
     frac = float(rng.uniform(*config.attached_fraction))
-    attached = sample_region(mesh, frac, rng, bounds=ATTACHMENT_BOUNDS)
+    side = mesh.bottom_nodes() if config.attachment_side == "bottom" else None
+    attached = sample_region(mesh, frac, rng, bounds=ATTACHMENT_BOUNDS, within=side)
     material = Material(
         young=float(rng.uniform(*config.young)),
         poisson=float(rng.uniform(*config.poisson)),

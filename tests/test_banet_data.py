@@ -52,10 +52,11 @@ def test_sample_arrays(dataset):
         assert s["label"].shape == (1, 64, 64, 64) and s["label"].dtype == np.uint8
         assert s["displacement"].shape == (mesh.num_nodes, 3)
         assert bool(s["converged"]) and np.isfinite(s["displacement"]).all()
-        # Attachments are a surface region within the configured fraction.
-        frac = s["attached"][mesh.surface_nodes].mean()
+        # Attachments: a region of the lowest surface within the configured share of it.
+        bottom = mesh.bottom_nodes()
+        frac = s["attached"][bottom].mean()
         assert 0.05 - 0.01 <= frac <= 0.5 + 0.01
-        assert not s["attached"][~mesh.surface_mask()].any()
+        assert not s["attached"][~bottom].any()
         vis = s["visible"][mesh.surface_nodes].mean()
         assert 0.1 - 0.01 <= vis <= 1.0
         # Labels: exactly the cells that hold attached nodes.
@@ -197,5 +198,7 @@ def test_bad_arguments(tmp_path):
         gen.generate(tmp_path, 1, device="tpu")
     with pytest.raises(ValueError, match="visible_fraction"):
         SampleConfig(visible_fraction=(0.0, 1.0))
+    with pytest.raises(ValueError, match="attachment_side"):
+        SampleConfig(attachment_side="top")
     with pytest.raises(FileNotFoundError, match="manifest"):
         open_dataset(tmp_path / "nothing")

@@ -100,6 +100,19 @@ def test_region_fraction_exact(tissues, fraction):
     assert not mask[~mesh.surface_mask()].any()
 
 
+@pytest.mark.parametrize("fraction", [0.05, 0.5, 1.0])
+def test_region_within_a_mask(tissues, fraction):
+    mesh = tissues[0]
+    bottom = mesh.bottom_nodes()
+    mask = sample_region(mesh, fraction, rng=3, within=bottom)
+    assert not mask[~bottom].any()
+    assert abs(int(mask.sum()) - fraction * bottom[mesh.surface_nodes].sum()) <= 1
+    with pytest.raises(ValueError, match="within"):
+        sample_region(mesh, 0.2, rng=3, within=np.zeros(mesh.num_nodes, dtype=bool))
+    with pytest.raises(ValueError, match="within"):
+        sample_region(mesh, 0.2, rng=3, within=bottom[:5])
+
+
 def test_region_same_seed_same_mask(tissues):
     a = sample_region(tissues[1], 0.2, rng=7)
     b = sample_region(tissues[1], 0.2, rng=7)

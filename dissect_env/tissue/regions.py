@@ -115,6 +115,7 @@ def sample_region(
     center: int | None = None,
     candidates: np.ndarray | None = None,
     geodesics: SurfaceGeodesics | None = None,
+    within: np.ndarray | None = None,
 ) -> np.ndarray:
     """(N,) bool mask of ``round(fraction * S)`` surface nodes of lowest D (paper Eq. 1).
 
@@ -129,6 +130,8 @@ def sample_region(
         center: the centre node P (a surface node); drawn uniformly when None.
         candidates: (N,) bool, surface nodes the centre may be drawn from (default: all).
         geodesics: a prebuilt `SurfaceGeodesics` for the same positions (saves a factorization).
+        within: (N,) bool, confine the region to these surface nodes (e.g. the lowest surface):
+            S counts only them, and the centre is drawn among them unless `candidates` is given.
     """
     if not (isinstance(fraction, (int, float, np.floating)) and 0 < fraction <= 1):
         raise ValueError(f"fraction: expected a number in (0, 1], got {fraction!r}")
@@ -140,8 +143,19 @@ def sample_region(
             )
     rng = as_generator(rng)
     surface = mesh.surface_mask()
+    allowed = surface
+    if within is not None:
+        within = np.asarray(within)
+        if within.shape != (mesh.num_nodes,) or within.dtype != bool:
+            raise ValueError(f"within: expected ({mesh.num_nodes},) bool, got {within.shape}")
+        allowed = surface & within
+        if not allowed.any():
+            raise ValueError("within: no surface node in the mask")
     if center is None:
-        pool = surface if candidates is None else surface & np.asarray(candidates, dtype=bool)
+        if candidates is None:
+            pool = allowed
+        else:
+            pool = surface & np.asarray(candidates, dtype=bool)
         if not pool.any():
             raise ValueError("candidates: no surface node to draw the centre from")
         center = int(rng.choice(np.flatnonzero(pool)))
@@ -150,8 +164,12 @@ def sample_region(
     weights = bounds.sample(rng) if weights is None else weights
     noise = PerlinNoise.random(rng, bounds.noise_wavelength)
     metric = region_metric(mesh, center, weights, noise, positions, geodesics)
-    count = max(1, round(fraction * mesh.surface_nodes.size))
-    chosen = mesh.surface_nodes[np.argsort(metric, kind="stable")[:count]]
+    nodes = mesh.surface_nodes
+    if within is not None:
+        keep = allowed[nodes]
+        nodes, metric = nodes[keep], metric[keep]
+    count = max(1, round(fraction * nodes.size))
+    chosen = nodes[np.argsort(metric, kind="stable")[:count]]
     mask = np.zeros(mesh.num_nodes, dtype=bool)
     mask[chosen] = True
     return mask

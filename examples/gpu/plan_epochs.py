@@ -23,13 +23,15 @@ from banet.model import UNet, UNetConfig
 
 
 def step_seconds(batch: int, device: str, repeats: int = 12, warmup: int = 4) -> float:
-    """Median wall time of one training step of the default model (bf16 autocast on CUDA)."""
+    """Median wall time of one training step of the default model as `banet train` runs it
+    (bf16 autocast and channels-last on CUDA)."""
     torch.backends.cudnn.benchmark = True
     sync = torch.cuda.synchronize if device == "cuda" else lambda: None
     cfg = UNetConfig()
-    model = UNet(cfg).to(device).train()
+    fmt = torch.channels_last_3d if device == "cuda" else torch.contiguous_format
+    model = UNet(cfg).to(device).train().to(memory_format=fmt)
     opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
-    x = torch.randn(batch, cfg.in_channels, 64, 64, 64, device=device)
+    x = torch.randn(batch, cfg.in_channels, 64, 64, 64, device=device).contiguous(memory_format=fmt)
     y = (torch.rand(batch, 1, 64, 64, 64, device=device) > 0.8).float()
     times = []
     for i in range(warmup + repeats):
