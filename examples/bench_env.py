@@ -4,11 +4,14 @@ The tool is driven by the scripted retraction policy with ground-truth attachmen
 most steps hold the tissue and pay a warm-started FEM solve (random actions rarely grasp and
 would only time the robot and the camera). One env prints steps/s (resets excluded and
 included) and where a step's time goes; the vector env prints total steps/s over all sub-envs
-and the share of the batched solve. Timings on a shared machine are noisy.
+(autoresets included: episodes end and restart during the run), the resets, the rebuilds of
+the batched solver and the share of the batched solve. Timings on a shared machine are noisy.
 
     python examples/bench_env.py                                   # one env, CPU
     python examples/bench_env.py --vector --num-envs 8             # vector env, CPU
-    python examples/bench_env.py --vector --num-envs 256 --device cuda --steps 50
+    python examples/bench_env.py --vector --num-envs 32 --tissue-pool 64   # pooled flaps
+    python examples/bench_env.py --vector --num-envs 256 --device cuda --steps 50 \
+        --tissue-pool 256 --pool-workers 15
 """
 
 from __future__ import annotations
@@ -85,7 +88,19 @@ def bench_vector(args) -> None:
     from dissect_env.envs.vector import TissueRetractionVectorEnv
 
     n = args.num_envs
-    venv = TissueRetractionVectorEnv(n, device=args.device, resample_tissue=not args.keep_tissues)
+    venv = TissueRetractionVectorEnv(
+        n,
+        device=args.device,
+        resample_tissue=not args.keep_tissues,
+        tissue_pool=args.tissue_pool,
+        tissue_pool_seed=args.pool_seed,
+        tissue_pool_workers=args.pool_workers,
+    )
+    if venv.tissue_pool is not None:
+        print(
+            f"tissue pool: {len(venv.tissue_pool)} flaps meshed in {venv.pool_seconds:.1f} s "
+            f"({args.pool_workers} workers)"
+        )
     policies = [ScriptedRetraction(ScriptedConfig(source="oracle")) for _ in range(n)]
 
     def split(obs, infos, i):
@@ -104,7 +119,9 @@ def bench_vector(args) -> None:
     start = None
     for k in range(args.steps + warm):
         if k == warm:
-            start, venv.solve_seconds = time.perf_counter(), 0.0
+            start = time.perf_counter()
+            venv.solve_seconds = venv.build_seconds = venv.reset_seconds = 0.0
+            venv.resets = venv.solver_builds = 0
         actions = np.stack(
             [p.act(split(obs, infos, i)[0], last[i]) for i, p in enumerate(policies)]
         )
@@ -124,6 +141,16 @@ def bench_vector(args) -> None:
         f"(first reset {reset_seconds:.1f} s)"
     )
     print(f"  total env steps/s: {steps / total:8.1f}  ({args.steps / total:.2f} vector steps/s)")
+    resets = max(venv.resets, 1)
+    print(
+        f"  autoresets: {venv.resets} ({1e3 * venv.reset_seconds / resets:.1f} ms each, "
+        f"{100 * venv.reset_seconds / total:4.1f} % of the time)"
+    )
+    builds = max(venv.solver_builds, 1)
+    print(
+        f"  solver rebuilds: {venv.solver_builds} ({1e3 * venv.build_seconds / builds:.1f} ms "
+        f"each, {100 * venv.build_seconds / total:4.1f} % of the time)"
+    )
     print(f"  batched FEM solve: {100 * venv.solve_seconds / total:5.1f} % of the time")
 
 
@@ -137,6 +164,17 @@ def main(argv: list[str] | None = None) -> None:
         "--keep-tissues",
         action="store_true",
         help="vector env: keep each sub-env's mesh between episodes (no solver rebuilds)",
+    )
+    parser.add_argument(
+        "--tissue-pool",
+        type=int,
+        default=None,
+        metavar="K",
+        help="vector env: draw the flaps from a pool of K meshed once (default: mesh at reset)",
+    )
+    parser.add_argument("--pool-seed", type=int, default=0, help="seed of the tissue pool")
+    parser.add_argument(
+        "--pool-workers", type=int, default=0, help="processes that mesh the pool (0: this one)"
     )
     parser.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     parser.add_argument("--seed", type=int, default=0)

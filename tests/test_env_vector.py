@@ -109,3 +109,89 @@ def test_sb3_adapter_trains_ppo():
             assert "terminal_observation" in infos[i] and infos[i]["TimeLimit.truncated"]
             assert infos[i]["step"] == 8  # the ending step's info
     assert ended
+
+
+@pytest.fixture(scope="module")
+def pool():
+    from dissect_env.envs.tissue_pool import TissuePool
+
+    return TissuePool(4, seed=0)
+
+
+def test_pooled_vector_env_same_seed_same_episodes_and_autoreset(pool):
+    def run():
+        venv = TissueRetractionVectorEnv(2, max_episode_steps=3, num_points=8, tissue_pool=pool)
+        obs, infos = venv.reset(seed=5)
+        frames = [(obs, infos["attached"], infos["young"])]
+        for _ in range(7):
+            obs, _, _, trunc, infos = venv.step(np.zeros((2, 4), dtype=np.float32))
+            if "attached" in infos:
+                frames.append((obs, infos["attached"], infos["young"]))
+                assert infos["_final_obs"].all() and trunc.all()
+                assert all(s.startswith("pool:") for s in infos["source"])
+        return venv, frames
+
+    venv_a, a = run()
+    _, b = run()
+    assert len(a) == 3 and venv_a.resets == 6 and venv_a.solver_builds == 0  # nothing grasped
+    for (obs_a, att_a, y_a), (obs_b, att_b, y_b) in zip(a, b, strict=True):
+        for k in obs_a:
+            np.testing.assert_array_equal(obs_a[k], obs_b[k])
+        np.testing.assert_array_equal(y_a, y_b)
+        for i in range(2):
+            np.testing.assert_array_equal(att_a[i], att_b[i])
+    youngs = [f[2][0] for f in a]
+    assert len(set(youngs)) == 3  # each episode draws anew
+
+
+def test_pooled_sub_env_matches_the_single_pooled_env_across_autoresets(pool):
+    """Sub-env 1 (seed 10 + 1) runs the episodes of a single env on the same pool, its solves
+    batched with a solver rebuilt only when a sub-env grasps a tissue it does not know."""
+    from dissect_env.envs.tissue_pool import PooledRetractionEnv
+
+    venv = TissueRetractionVectorEnv(2, max_episode_steps=10, tissue_pool=pool)
+    single = PooledRetractionEnv(pool, max_episode_steps=10)
+    obs, infos = venv.reset(seed=10)
+    o1, i1 = single.reset(seed=11)
+    policies = [ScriptedRetraction(ScriptedConfig(source="oracle")) for _ in range(3)]
+    for i in range(2):
+        policies[i].reset(*_split(obs, infos, i))
+    policies[2].reset(o1, i1)
+    last = [_split(obs, infos, i)[1] for i in range(2)]
+    solved = ends = 0
+    for _ in range(24):
+        actions = np.stack([policies[i].act(_split(obs, infos, i)[0], last[i]) for i in range(2)])
+        obs, rew, term, trunc, infos = venv.step(actions)
+        o1, r1, t1, tr1, i1 = single.step(policies[2].act(o1, i1))
+        assert rew[1] == pytest.approx(r1, rel=1e-6, abs=1e-9)
+        assert (term[1], trunc[1]) == (t1, tr1)
+        solved += i1["is_grasping"]
+        for i in range(2):
+            if term[i] or trunc[i]:
+                policies[i].reset(*_split(obs, infos, i))
+        if t1 or tr1:
+            ends += 1
+            o1, i1 = single.reset()
+            policies[2].reset(o1, i1)
+            assert infos["source"][1] == i1["source"]
+        last = [_split(obs, infos, i)[1] for i in range(2)]
+        for k in o1:
+            np.testing.assert_allclose(obs[k][1], o1[k], atol=1e-6)
+    assert solved >= 3 and ends >= 1
+    assert 1 <= venv.solver_builds <= venv.resets
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "name"),
+    [
+        ({"tissue_pool": 0}, "tissue_pool"),
+        ({"tissue_pool": 2.5}, "tissue_pool"),
+        ({"tissue_pool": True}, "tissue_pool"),
+        ({"tissue_pool": 2, "tissue_pool_seed": -1}, "tissue_pool_seed"),
+        ({"tissue_pool": 2, "tissue_pool_workers": -1}, "tissue_pool_workers"),
+        ({"tissue_pool": 2, "tissue": "phantom"}, "tissue_pool"),
+    ],
+)
+def test_bad_pool_arguments(kwargs, name):
+    with pytest.raises(ValueError, match=name):
+        TissueRetractionVectorEnv(2, **kwargs)

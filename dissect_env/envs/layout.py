@@ -7,11 +7,18 @@ the camera then looks at the dissection line from the free side, under the flap 
 lifts towards it, which is how a surgeon sets up the view of a dissection. Without this layout
 a fixed camera would face the attached end of the flap in about half of the episodes, and the
 attached tissue itself would hide the line there whatever the robot did.
+
+What depends on a mesh only (its underside, surface edges, underside rim and the heat-method
+geodesic factorization) is computed once per mesh object and kept while the mesh lives
+(`mesh_geometry`): meshes are immutable, so drawing new attachments on a kept mesh (the vector
+env's ``resample_tissue=False``, `dissect_env.envs.tissue_pool`) gives the same regions as
+before, only faster.
 """
 
 from __future__ import annotations
 
 import math
+import weakref
 from dataclasses import dataclass
 
 import numpy as np
@@ -30,6 +37,7 @@ from dissect_env.tissue import (
     phantom,
     sample_region,
 )
+from dissect_env.tissue.regions import SurfaceGeodesics
 
 Range = tuple[float, float]
 
@@ -43,6 +51,40 @@ class Layout:
     underside: np.ndarray
     line: np.ndarray
     source: str
+
+
+class MeshGeometry:
+    """What the layout needs of a mesh that depends on the mesh alone (arrays read-only)."""
+
+    def __init__(self, mesh: TetMesh):
+        self.underside = _frozen(mesh.bottom_nodes())
+        self.edges = _frozen(surface_edges(mesh))
+        self.rim = _frozen(np.flatnonzero(rim_nodes(mesh, self.underside, self.edges)))
+        self._mesh = weakref.ref(mesh)
+        self._geodesics: SurfaceGeodesics | None = None
+
+    @property
+    def geodesics(self) -> SurfaceGeodesics:
+        """Heat-method geodesics on the rest surface (factorized at the first call)."""
+        if self._geodesics is None:
+            self._geodesics = SurfaceGeodesics.build(self._mesh())
+        return self._geodesics
+
+
+_GEOMETRY: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def _frozen(a: np.ndarray) -> np.ndarray:
+    a.setflags(write=False)
+    return a
+
+
+def mesh_geometry(mesh: TetMesh) -> MeshGeometry:
+    """The `MeshGeometry` of `mesh`, cached per mesh object (meshes are immutable)."""
+    geo = _GEOMETRY.get(mesh)
+    if geo is None:
+        geo = _GEOMETRY[mesh] = MeshGeometry(mesh)
+    return geo
 
 
 def _rotate_z(nodes: np.ndarray, angle: float) -> np.ndarray:
@@ -80,16 +122,18 @@ def sample_attachments(
 ) -> np.ndarray:
     """(N,) bool ground-truth attachments: Eq. (1) region from the underside rim node farthest
     along `azimuth` (+- `jitter` rad), kept on the underside and connected."""
-    underside = mesh.bottom_nodes()
-    edges = surface_edges(mesh)
-    rim = np.flatnonzero(rim_nodes(mesh, underside, edges))
+    geo = mesh_geometry(mesh)
+    underside, edges, rim = geo.underside, geo.edges, geo.rim
     if rim.size == 0:
         raise ValueError("mesh: its underside has no rim (no node of it borders the side wall)")
     a = azimuth + float(rng.uniform(-jitter, jitter))
     far = mesh.nodes[rim, :2].astype(np.float64) @ np.array([math.cos(a), math.sin(a)])
     centre = int(rim[np.argmax(far)])
     frac = float(rng.uniform(*fraction))
-    region = sample_region(mesh, frac, rng, bounds=ATTACHMENT_BOUNDS, center=centre) & underside
+    region = sample_region(
+        mesh, frac, rng, bounds=ATTACHMENT_BOUNDS, center=centre, geodesics=geo.geodesics
+    )
+    region &= underside
     if not region[centre]:
         region[centre] = True
     return connected_component(edges, region, centre)
@@ -129,6 +173,7 @@ def phantom_layout(
 
 def make_layout(mesh: TetMesh, attached: np.ndarray, source: str) -> Layout:
     """The Layout of `mesh` with ground-truth `attached` nodes (underside and line derived)."""
-    underside = mesh.bottom_nodes()
-    line = dissection_line(mesh, attached, underside)
+    geo = mesh_geometry(mesh)
+    underside = geo.underside.copy()
+    line = dissection_line(mesh, attached, underside, geo.edges)
     return Layout(mesh, attached, underside, line, source)

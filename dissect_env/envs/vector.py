@@ -11,13 +11,30 @@ final observation in ``info["final_obs"]``) or by mask: ``reset(options={"reset_
 `SB3VecEnv` adapts any Gymnasium vector env with "SameStep" autoreset to Stable-Baselines3's
 `VecEnv` interface (which does not accept Gymnasium's `VectorEnv`).
 
-With `resample_tissue=False` every sub-env keeps its first mesh and material for all its
-episodes (new attachments, tool start each episode): the batched solver is then built once,
-instead of again after every step in which some sub-env drew a new tissue.
+Resets. A reset with a new random flap costs about 57 ms of CPU (2-core machine), 90 % of it
+meshing and placing the flap; with hundreds of sub-envs and episodes of a few dozen steps the
+resets, not the batched solves, would set the pace. Two options make them cheap:
+
+- ``tissue_pool=K`` (an int, or a prebuilt `dissect_env.envs.tissue_pool.TissuePool`): K flaps
+  are meshed once at construction (``tissue_pool_seed``, default 0; in
+  ``tissue_pool_workers`` spawned processes, default 0 = in this one), and every reset draws a
+  flap and its placement from them, with new attachments, material and tool start (about
+  10 ms). Episodes are then a function of (K, tissue_pool_seed, the reset seed): the same
+  arguments and seed give the same episodes; they differ from those of the pool-less env.
+- ``resample_tissue=False``: every sub-env keeps its first mesh and material for all its
+  episodes (new attachments and tool start each episode).
+
+The batched solver covers one tissue per sub-env and is rebuilt (a few ms per tissue) only
+when a sub-env that asks for a solve holds a tissue it does not know: a sub-env reset onto a
+new tissue holds nothing until its tool grasps, so the rebuilds of all the sub-envs reset
+meanwhile happen at once, instead of one in every step in which some sub-env was reset.
+`reset_seconds`, `resets`, `build_seconds`, `solver_builds` and `solve_seconds` count where the
+time goes.
 """
 
 from __future__ import annotations
 
+import time
 from typing import Any
 
 import numpy as np
@@ -25,6 +42,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space, concatenate, create_empty_array
 
 from dissect_env.envs.retraction import TissueRetractionConfig, TissueRetractionEnv
+from dissect_env.envs.tissue_pool import PooledRetractionEnv, TissuePool, check_pool
 from dissect_env.sim import BatchSolver
 
 # Reset-info entries whose shape differs between tissues: kept as object arrays.
@@ -40,6 +58,10 @@ class TissueRetractionVectorEnv(VectorEnv):
             replace fields (e.g. ``device="cuda"``).
         autoreset_mode: "SameStep" (default), "NextStep" or "Disabled" (reset by mask).
         resample_tissue: draw a new tissue at every reset (True) or keep each sub-env's first.
+        tissue_pool: None (default: every reset meshes a new flap), K >= 1 (draw the flaps from
+            a pool of K meshed once) or a `TissuePool` (shared, e.g. between vector envs).
+        tissue_pool_seed: seed of the pool of K flaps (int >= 0, default 0).
+        tissue_pool_workers: processes that mesh the pool (0, default: this one).
         render_mode: None or "rgb_array" (a tuple of frames, one per sub-env).
     """
 
@@ -49,11 +71,15 @@ class TissueRetractionVectorEnv(VectorEnv):
         config: TissueRetractionConfig | None = None,
         autoreset_mode: str | AutoresetMode = AutoresetMode.SAME_STEP,
         resample_tissue: bool = True,
+        tissue_pool: int | TissuePool | None = None,
+        tissue_pool_seed: int = 0,
+        tissue_pool_workers: int = 0,
         render_mode: str | None = None,
         **overrides,
     ):
         if not (isinstance(num_envs, int) and num_envs >= 1):
             raise ValueError(f"num_envs: expected an int >= 1, got {num_envs!r}")
+        _check_pool_args(tissue_pool, tissue_pool_seed, tissue_pool_workers)
         try:
             mode = AutoresetMode(autoreset_mode)
         except ValueError as exc:
@@ -61,13 +87,37 @@ class TissueRetractionVectorEnv(VectorEnv):
                 f"autoreset_mode: expected one of {[m.value for m in AutoresetMode]}, "
                 f"got {autoreset_mode!r}"
             ) from exc
-        self.envs = [
-            TissueRetractionEnv(config, render_mode=render_mode, **overrides)
-            for _ in range(num_envs)
-        ]
+        if tissue_pool is None:
+            self.envs = [
+                TissueRetractionEnv(config, render_mode=render_mode, **overrides)
+                for _ in range(num_envs)
+            ]
+        else:
+            self.envs = [
+                PooledRetractionEnv(None, config, render_mode=render_mode, **overrides)
+                for _ in range(num_envs)
+            ]
+        first = self.envs[0]
+        if tissue_pool is not None and first.config.tissue != "random":
+            raise ValueError(
+                f"tissue_pool: only for tissue='random', got tissue={first.config.tissue!r}"
+            )
+        self.pool_seconds = 0.0
+        if tissue_pool is not None:
+            start = time.perf_counter()
+            if isinstance(tissue_pool, TissuePool):
+                check_pool(tissue_pool, first.config)
+            else:
+                tissue_pool = TissuePool(
+                    tissue_pool, tissue_pool_seed, first.config.tissue_config, tissue_pool_workers
+                )
+            tissue_pool.prepare(first.config.camera_azimuth)
+            self.pool_seconds = time.perf_counter() - start
+        self.tissue_pool: TissuePool | None = tissue_pool
         for env in self.envs:
             env._own_solver = False
-        first = self.envs[0]
+            if tissue_pool is not None:
+                env.pool = tissue_pool
         self.config = first.config
         self.num_envs = num_envs
         self.render_mode = render_mode
@@ -81,8 +131,12 @@ class TissueRetractionVectorEnv(VectorEnv):
         self._autoreset = np.zeros(num_envs, dtype=bool)
         self._ready = np.zeros(num_envs, dtype=bool)
         self._solver: BatchSolver | None = None
-        self._solver_key: tuple | None = None
+        self._slot_rest: list = []
         self.solve_seconds = 0.0
+        self.build_seconds = 0.0
+        self.solver_builds = 0
+        self.reset_seconds = 0.0
+        self.resets = 0
 
     # ------------------------------------------------------------------ helpers
     def _merge(self, infos: dict, info: dict, i: int) -> dict:
@@ -96,20 +150,34 @@ class TissueRetractionVectorEnv(VectorEnv):
         opts = dict(options or {})
         if not self.resample_tissue and env.layout is not None:
             opts["keep_mesh"] = True
+        start = time.perf_counter()
         obs, info = env.reset(seed=seed, options=opts)
+        self.reset_seconds += time.perf_counter() - start
+        self.resets += 1
         self._ready[i] = True
         return obs, info
 
-    def _batch_solver(self) -> BatchSolver:
-        key = tuple((id(e.mesh), id(e.material)) for e in self.envs)
-        if self._solver is None or key != self._solver_key:
+    def _knows(self, i: int) -> bool:
+        """Whether the batched solver holds sub-env `i`'s current tissue and material."""
+        s, e = self._solver, self.envs[i]
+        return s is not None and s.meshes[i] is e.mesh and s.materials[i] is e.material
+
+    def _batch_solver(self, solving: list[int]) -> BatchSolver:
+        """The batched solver, rebuilt for all current tissues if one of `solving` is new."""
+        if self._solver is None or not all(self._knows(i) for i in solving):
+            start = time.perf_counter()
             self._solver = BatchSolver(
                 [e.mesh for e in self.envs],
                 [e.material for e in self.envs],
                 device=self.config.device,
                 options=self.config.solver,
             )
-            self._solver_key = key
+            self._solver.engine  # noqa: B018 (build the device arrays now, to time them)
+            # A slot whose sub-env moves on to a new tissue gets its old rest problem until
+            # the next rebuild (its result is not used).
+            self._slot_rest = [(e._rest_bcs(), e._u_rest) for e in self.envs]
+            self.build_seconds += time.perf_counter() - start
+            self.solver_builds += 1
         return self._solver
 
     # ------------------------------------------------------------------ gym API
@@ -211,21 +279,27 @@ class TissueRetractionVectorEnv(VectorEnv):
         """One batched solve for all sub-envs (trivial problems for those without a grasp)."""
         if not any(p.request is not None for p in pending):
             return [None] * len(pending)
-        import time
-
         by_env = {int(i): p for i, p in zip(idx, pending, strict=True)}
+        solving = [i for i, p in by_env.items() if p.request is not None]
+        try:
+            solver = self._batch_solver(solving)
+        except (RuntimeError, ArithmeticError, np.linalg.LinAlgError):
+            return [None] * len(pending)
         bcs, x0 = [], []
         for i, env in enumerate(self.envs):
             p = by_env.get(i)
             if p is not None and p.request is not None:
                 bcs.append(p.request[0])
                 x0.append(p.request[1])
-            else:
+            elif self._knows(i):
                 bcs.append(env._rest_bcs())
                 x0.append(env.u)
+            else:
+                bcs.append(self._slot_rest[i][0])
+                x0.append(self._slot_rest[i][1])
         start = time.perf_counter()
         try:
-            solved = self._batch_solver().solve(bcs, x0)
+            solved = solver.solve(bcs, x0)
         except (RuntimeError, ArithmeticError, np.linalg.LinAlgError):
             solved = [None] * self.num_envs
         self.solve_seconds += time.perf_counter() - start
@@ -239,6 +313,17 @@ class TissueRetractionVectorEnv(VectorEnv):
     def close_extras(self, **kwargs) -> None:
         for e in self.envs:
             e.close()
+
+
+def _check_pool_args(pool, seed, workers) -> None:
+    if not (pool is None or isinstance(pool, TissuePool)):
+        if isinstance(pool, bool) or not isinstance(pool, int | np.integer) or pool < 1:
+            raise ValueError(
+                f"tissue_pool: expected None, an int >= 1 or a TissuePool, got {pool!r}"
+            )
+    for name, value in (("tissue_pool_seed", seed), ("tissue_pool_workers", workers)):
+        if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 0:
+            raise ValueError(f"{name}: expected an int >= 0, got {value!r}")
 
 
 def _copy(obs: dict) -> dict:
