@@ -300,7 +300,15 @@ def _add_phantoms(p: argparse.ArgumentParser) -> None:
         action="store_true",
         help="an untrained default network (tests/CI: every number is then meaningless)",
     )
-    p.add_argument("--out", default=None, help="write table2.md, cases.csv and PNGs here")
+    p.add_argument(
+        "--out",
+        default=None,
+        help="write table2.md, cases.csv and PNGs here; each finished group is kept in "
+        "OUT/groups and a rerun with the same OUT reuses those whose settings match",
+    )
+    p.add_argument(
+        "--fresh", action="store_true", help="recompute every group, ignoring OUT/groups"
+    )
     p.add_argument(
         "--mode",
         choices=("oracle", "estimated", "both"),
@@ -362,6 +370,9 @@ def _run_phantoms(args: argparse.Namespace) -> int:
         workers=args.workers,
         progress=not args.no_progress,
         quick=args.quick,
+        out=args.out,
+        fresh=args.fresh,
+        log=lambda text: print(f"banet phantoms: {text}", flush=True),
     )
     print(markdown_report(result))
     if args.out is not None:

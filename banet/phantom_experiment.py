@@ -45,9 +45,11 @@ Metrics (Table II):
   acquired point cloud and the corresponding one in the deformed configuration [simulated with
   the predicted attachments], relative to the AVE at rest". Ours, per acquisition: the mean
   distance (mm) between every cloud point and the twin's position of the rest-surface point it
-  corresponds to, minus the same mean at rest (the lift-0 cloud of the same series against the
-  undeformed mesh), which holds the sensor noise and correspondence error (the paper's median
-  AVE at rest was 4.8 mm). The correspondence of a cloud point is, in oracle mode, the exact
+  corresponds to, minus the same mean at rest (the cloud of the rest equilibrium of the same
+  series, `rest_equilibrium`: lift 0 with the grasp closed, gravity and contact, against the
+  mesh the twin starts from), which holds the sensor noise and correspondence error (the
+  paper's median AVE at rest was 4.8 mm). A rest solve that fails falls back to the undeformed
+  mesh; the report counts them. The correspondence of a cloud point is, in oracle mode, the exact
   surface point its ray hit (barycentric on the hit face); in estimated mode the matched node
   nearest to it after registration. The difference can be negative.
 - AVE Same: the same with the true attachments fixed in the twin.
@@ -65,20 +67,27 @@ median (25th-75th percentile) of each metric and the number of acquisitions, fai
 Known gaps to the lab: the simulated "reality" differs from the twin only by its law and by
 the board contact, so AVE Same comes out far below the paper's 3-4 mm (measured: medians
 0.0-1.6 mm per row on the full grid); there is no time-dependent silicone, no calibration
-error and the tissue segmentation of the cloud is perfect. Lift 0 (the AVE reference) is the
-undeformed mesh: on its support, gravity only presses the phantom on (and the contact solve
-of that state does not converge from rest). Full grid, oracle mode, random weights, 2 workers
+error and the tissue segmentation of the cloud is perfect. Gravity only presses the phantom
+on its support at rest: the rest equilibria move it by at most ~0.03 mm (all 75 of the full
+grid converge, 2-165 Newton iterations). Full grid, oracle mode, random weights, 2 workers
 on a 2-core CPU: 256 s; the quick subset with both modes, 1 worker: about 25 s.
 
 The grid runs one task per (phantom, configuration, start), all its grasp points and lifts, in
 worker processes (spawn) like `banet evaluate`; every random draw (depth noise) comes from a
 seed sequence of (seed, case), so the result does not depend on the number of workers.
+Resume: with an output folder each finished group is saved at once per mode, atomically, as
+``OUT/groups/<phantom>-c<config>-<start>-<mode>.npz`` (pickle-free: JSON records and the
+figures' arrays) with its fingerprint (`group_fingerprint`: cache version, group, mode,
+weights SHA-256 or random seed, every config field that affects it; not the device). A rerun
+reuses the groups whose fingerprint matches, recomputes (and names) the others, and writes
+the tables and figures from all; ``--fresh`` reuses none.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import io
+import json
 import math
 import multiprocessing as mp
 import os
@@ -91,7 +100,7 @@ import numpy as np
 
 from banet.metrics import dice_score, true_positive_rate
 from banet.voxelize import label_grid
-from dissect_env.fileio import atomic_write_bytes, atomic_write_text
+from dissect_env.fileio import atomic_savez, atomic_write_bytes, atomic_write_text
 from dissect_env.sim import BoundaryConditions, Material, Obstacle, StaticSolver, displacement_grasp
 from dissect_env.sim.material import MODELS
 from dissect_env.tissue.mesh import TetMesh
@@ -357,6 +366,38 @@ def twin_bcs(setup: Setup, fixed: np.ndarray, grasp: int, lift: float, gravity: 
     )
 
 
+@dataclass(frozen=True, eq=False)
+class RestState:
+    """The phantom at rest on its support with the grasp closed (lift 0)."""
+
+    displacement: np.ndarray
+    """(N, 3) float32 rest displacement (m): the equilibrium, or zeros where it failed."""
+    converged: bool
+    info: dict
+    """rest_converged, rest_newton, rest_max_mm (largest node displacement), rest_message."""
+
+
+def rest_equilibrium(setup: Setup, grasp: int, solver: StaticSolver | None = None) -> RestState:
+    """The reality at lift 0: stitched, the grasped nodes of slot `grasp` held where they
+    are, gravity, frictionless board/capsule contact (`reality_bcs(setup, grasp, 0.0)`).
+
+    The meshed shape is stress-free on its support, so gravity only presses it on: the
+    rest displacement is microns (sag into the penalty and between supports). A solve that
+    does not converge falls back to the undeformed mesh (zeros), `converged` False.
+    """
+    solver = StaticSolver(setup.mesh, setup.reality) if solver is None else solver
+    res = solver.solve(reality_bcs(setup, grasp, 0.0))
+    ok = bool(res.converged and np.isfinite(res.displacement).all())
+    u = np.asarray(res.displacement, dtype=np.float32) if ok else np.zeros_like(setup.mesh.nodes)
+    info = {
+        "rest_converged": ok,
+        "rest_newton": int(res.newton_iterations),
+        "rest_max_mm": float(np.linalg.norm(u, axis=1).max() * 1e3),
+        "rest_message": res.message,
+    }
+    return RestState(u, ok, info)
+
+
 # ----------------------------------------------------------------------------- sensing
 def _psm(port):
     import torch
@@ -575,6 +616,7 @@ CSV_FIELDS = (
     "reality_newton",
     "twin_converged",
     "same_converged",
+    "rest_converged",
 )
 
 
@@ -587,6 +629,9 @@ class GroupResult:
     intersections: list[dict] = field(default_factory=list)
     figures: list[dict] = field(default_factory=list)
     seconds: float = 0.0
+    rest: list[dict] = field(default_factory=list)
+    """Per grasp, the rest equilibrium solve (`rest_equilibrium`): converged, iterations,
+    largest displacement (mm), message."""
 
 
 def _case_rng(cfg: ExperimentConfig, group: Group, grasp: int, step: int):
@@ -636,14 +681,18 @@ def run_group(
     for slot, k in enumerate(group.grasps):
         grasped = setup.grasped[slot]
         base = {"phantom": group.phantom, "config": group.config, "start": group.start, "grasp": k}
-        # At rest the phantom lies on its support (board or capsule), whose shape it was meshed
-        # in: gravity only presses it on, so the rest state is the undeformed mesh.
+        # At rest (lift 0) the grasp holds its nodes where they are, gravity presses the
+        # phantom on its support: the rest equilibrium is the AVE's reference state (the
+        # undeformed mesh where that solve fails, counted in the report).
+        rest = rest_equilibrium(setup, slot, reality)
+        out.rest.append({**base, **rest.info})
+        u_rest = rest.displacement
         prev = None
-        rest_obs = sensor.observe(np.zeros_like(mesh.nodes), slot, _case_rng(cfg, group, k, 0))
+        rest_obs = sensor.observe(u_rest, slot, _case_rng(cfg, group, k, 0))
         ave_rest, prev_reg = {}, {}
         for mode in modes:
             if mode == "oracle":
-                c = oracle_correspondence(mesh, np.zeros_like(mesh.nodes), rest_obs)
+                c = oracle_correspondence(mesh, u_rest, rest_obs)
             else:
                 c = estimated_correspondence(mesh, rest_obs, sensor.camera.position)
                 prev_reg[mode] = c.displacement
@@ -694,6 +743,7 @@ def run_group(
                     "penetration_mm": res.penetration * 1e3,
                     "reality_newton": res.newton_iterations,
                     "contact_nodes": int(contact.sum()),
+                    "rest_converged": rest.converged,
                 }
                 if mode == "oracle":
                     corr = oracle_correspondence(mesh, truth, obs)
@@ -748,7 +798,7 @@ def run_group(
                             "x0": tw if tw_ok else None,
                         }
                     )
-                    if slot == 0 and mode == modes[0]:
+                    if slot == 0:
                         out.figures.append(
                             _figure_payload(
                                 group,
@@ -763,6 +813,7 @@ def run_group(
                                 tw.displacement if tw_ok else None,
                                 same.displacement if same_ok else None,
                                 rec,
+                                mode,
                             )
                         )
     for mode in modes:
@@ -812,7 +863,7 @@ def _intersection(group, setup, twin, label, mode, items, lift) -> dict:
 
 
 def _figure_payload(
-    group, setup, grasp, lift, rest_obs, obs, pred_grid, label, grid, tw, same, rec
+    group, setup, grasp, lift, rest_obs, obs, pred_grid, label, grid, tw, same, rec, mode
 ):
     from banet.voxelize import voxelize
 
@@ -822,6 +873,7 @@ def _figure_payload(
         "title": f"{group.phantom} c{group.config} {group.start}, grasp {grasp}, "
         f"lift {lift * 1e3:.0f} mm",
         "key": group.key,
+        "mode": mode,
         "inside": sdf < grid.voxel_size,
         "label": label,
         "pred": pred_grid,
@@ -873,9 +925,9 @@ def _init_worker(weights: str, device: str, threads: int) -> None:
     _WORKER["predictor"] = AttachmentPredictor.from_pretrained(weights, device=device)
 
 
-def _group_task(args) -> GroupResult:
-    group, cfg, modes, device = args
-    return run_group(group, cfg, _WORKER["predictor"], modes, device)
+def _group_task(args) -> tuple[int, GroupResult, tuple[str, ...]]:
+    index, group, cfg, modes, device = args
+    return index, run_group(group, cfg, _WORKER["predictor"], modes, device), modes
 
 
 @dataclass
@@ -890,6 +942,8 @@ class ExperimentResult:
     random_weights: bool
     workers: int
     quick: bool = False
+    reused: int = 0
+    """Group results (per mode) taken from the output folder's cache."""
 
     @property
     def records(self) -> list[dict]:
@@ -923,8 +977,18 @@ def run_experiment(
     workers: int = 1,
     progress: bool = True,
     quick: bool = False,
+    out: str | os.PathLike | None = None,
+    fresh: bool = False,
+    log=None,
 ) -> ExperimentResult:
-    """Run the grid of `cfg`; one task per (phantom, configuration, start)."""
+    """Run the grid of `cfg`; one task per (phantom, configuration, start).
+
+    With `out`, each finished group's result per mode is saved at once (atomically) under
+    ``out/groups`` with the fingerprint of everything it depends on (`group_fingerprint`);
+    a later run with the same `out` reuses those whose fingerprint matches and recomputes
+    the others (`fresh`: reuses none). `log(text)` receives what was reused and why a cached
+    result was recomputed.
+    """
     from tqdm import tqdm
 
     if not isinstance(cfg, ExperimentConfig):
@@ -934,44 +998,244 @@ def run_experiment(
     if device not in ("cpu", "cuda"):
         raise ValueError(f"device: expected 'cpu' or 'cuda', got {device!r}")
     modes = check_modes(mode)
+    if random_weights and weights is not None:
+        raise ValueError("weights: give either a weights file or random_weights, not both")
+    if weights is not None and not Path(weights).is_file():
+        raise FileNotFoundError(f"weights: no weights file at {weights}")
+    log = log or (lambda text: None)
     start = time.perf_counter()
-    predictor, path = make_predictor(
-        None if weights is None else str(weights), random_weights, device, cfg.seed
-    )
     groups = experiment_grid(cfg)
-    workers = min(workers, len(groups))
-    tasks = [(g, cfg, modes, device) for g in groups]
-    if workers == 1:
-        results = [
-            run_group(g, cfg, predictor, modes, device)
-            for g in tqdm(groups, desc="phantoms", disable=not progress)
-        ]
-    else:
-        from banet.predict import shipped_weights_path
+    wid = weights_id(weights, random_weights, cfg.seed)
+    cache = None if out is None else Path(out) / "groups"
+    parts: dict[tuple[int, str], dict] = {}
+    if cache is not None:
+        if fresh:
+            log(f"--fresh: not reusing cached group results in {cache}")
+        else:
+            for i, g in enumerate(groups):
+                for m in modes:
+                    fp = group_fingerprint(cfg, g, m, wid)
+                    part, why = load_group_part(group_path(cache, g, m), fp)
+                    if part is not None:
+                        parts[i, m] = part
+                    elif why is not None:
+                        log(f"recomputing {g.key}-{m}: {why}")
+    reused = len(parts)
+    todo = [(i, g, tuple(m for m in modes if (i, m) not in parts)) for i, g in enumerate(groups)]
+    todo = [t for t in todo if t[2]]
+    if cache is not None and reused:
+        log(f"reusing {reused} of {len(groups) * len(modes)} group results from {cache}")
 
-        path = str(shipped_weights_path()) if path is None else path
-        threads = max(1, (os.cpu_count() or 1) // workers)
-        with mp.get_context("spawn").Pool(
-            workers, initializer=_init_worker, initargs=(path, device, threads)
-        ) as pool:
-            results = list(
-                tqdm(
-                    pool.imap(_group_task, tasks),
-                    total=len(tasks),
-                    desc="phantoms",
-                    disable=not progress,
-                )
-            )
+    def finished(i: int, result: GroupResult, run_modes: tuple[str, ...]) -> None:
+        for m in run_modes:
+            part = split_group_result(result, m, group_fingerprint(cfg, groups[i], m, wid))
+            if cache is not None:
+                save_group_part(group_path(cache, groups[i], m), part)
+            parts[i, m] = decode_part(*encode_part(part))  # the form a reload gives
+
+    path = None
+    used = 1
+    if todo:
+        predictor, path = make_predictor(
+            None if weights is None else str(weights), random_weights, device, cfg.seed
+        )
+        used = min(workers, len(todo))
+        bar = tqdm(total=len(todo), desc="phantoms", disable=not progress)
+        if used == 1:
+            for i, g, run_modes in todo:
+                finished(i, run_group(g, cfg, predictor, run_modes, device), run_modes)
+                bar.update()
+        else:
+            from banet.predict import shipped_weights_path
+
+            path = str(shipped_weights_path()) if path is None else path
+            threads = max(1, (os.cpu_count() or 1) // used)
+            tasks = [(i, g, cfg, run_modes, device) for i, g, run_modes in todo]
+            with mp.get_context("spawn").Pool(
+                used, initializer=_init_worker, initargs=(path, device, threads)
+            ) as pool:
+                for i, result, run_modes in pool.imap_unordered(_group_task, tasks):
+                    finished(i, result, run_modes)
+                    bar.update()
+        bar.close()
+    results = [merge_group_parts(g, [parts[i, m] for m in modes]) for i, g in enumerate(groups)]
+    if random_weights:
+        label = "random (untrained)"
+    else:
+        label = str(weights) if weights is not None else str(path or "shipped")
     return ExperimentResult(
         cfg,
         modes,
         results,
         time.perf_counter() - start,
-        "random (untrained)" if random_weights else str(path or "shipped"),
+        label,
         random_weights,
-        workers,
+        used,
         quick,
+        reused=reused,
     )
+
+
+# ----------------------------------------------------------------------------- resume cache
+CACHE_VERSION = 2
+"""Bump when a change of the code changes what a group computes (v2: rest equilibrium)."""
+
+_NOT_FINGERPRINTED = ("phantoms", "configs", "starts", "max_grasps", "report_lifts")
+"""Config fields that only choose groups (the group's own grasps are fingerprinted) or rows."""
+
+
+def weights_id(weights, random_weights: bool, seed: int) -> str:
+    """What identifies the network: the weights file's SHA-256, or the random network's
+    seed (shipped weights: their file's)."""
+    import hashlib
+
+    if random_weights:
+        return f"random-weights:seed={seed}"
+    if weights is None:
+        from banet.predict import shipped_weights_path
+
+        weights = shipped_weights_path()
+    digest = hashlib.sha256()
+    with open(weights, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            digest.update(chunk)
+    return f"sha256:{digest.hexdigest()}"
+
+
+def group_fingerprint(cfg: ExperimentConfig, group: Group, mode: str, weights: str) -> dict:
+    """Everything a group's result in `mode` depends on (JSON types): the cache version, the
+    group, the mode, the network and every config field but those that select groups or
+    rows. The device is left out: CPU and CUDA solve the same problem."""
+    config = {
+        f.name: getattr(cfg, f.name)
+        for f in dataclasses.fields(cfg)
+        if f.name not in _NOT_FINGERPRINTED
+    }
+    fp = {
+        "version": CACHE_VERSION,
+        "group": {
+            "phantom": group.phantom,
+            "config": group.config,
+            "start": group.start,
+            "grasps": list(group.grasps),
+        },
+        "mode": mode,
+        "weights": weights,
+        "config": config,
+    }
+    return json.loads(json.dumps(fp))
+
+
+def group_path(cache: Path, group: Group, mode: str) -> Path:
+    return Path(cache) / f"{group.key}-{mode}.npz"
+
+
+def _fingerprint_diff(old: dict, new: dict) -> list[str]:
+    names = []
+    for key in sorted(set(old) | set(new)):
+        a, b = old.get(key), new.get(key)
+        if isinstance(a, dict) and isinstance(b, dict):
+            names += [f"{key}.{k}" for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]
+        elif a != b:
+            names.append(key)
+    return names
+
+
+def split_group_result(result: GroupResult, mode: str, fingerprint: dict) -> dict:
+    """The part of `result` that belongs to `mode`, as a cacheable dict."""
+    return {
+        "fingerprint": fingerprint,
+        "key": result.key,
+        "mode": mode,
+        "seconds": result.seconds,
+        "records": [r for r in result.records if r["mode"] == mode],
+        "intersections": [r for r in result.intersections if r["mode"] == mode],
+        "figures": [f for f in result.figures if f.get("mode") == mode],
+        "rest": result.rest,
+    }
+
+
+def merge_group_parts(group: Group, parts: list[dict]) -> GroupResult:
+    """One group's result from its per-mode parts (in mode order), records ordered as one
+    run over all modes gives them: grasp, lift, mode."""
+    order = {p["mode"]: n for n, p in enumerate(parts)}
+    records = sorted(
+        (r for p in parts for r in p["records"]),
+        key=lambda r: (group.grasps.index(r["grasp"]), r["lift_mm"], order[r["mode"]]),
+    )
+    return GroupResult(
+        group.key,
+        records,
+        [r for p in parts for r in p["intersections"]],
+        [f for p in parts for f in p["figures"]],
+        max(p["seconds"] for p in parts),
+        parts[0]["rest"],
+    )
+
+
+def _plain(value, arrays: dict):
+    """JSON-able copy of `value`; arrays move into `arrays` (named a0, a1, ...)."""
+    if isinstance(value, np.ndarray):
+        name = f"a{len(arrays)}"
+        arrays[name] = value
+        return {"__array__": name}
+    if isinstance(value, dict):
+        return {str(k): _plain(v, arrays) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_plain(v, arrays) for v in value]
+    if isinstance(value, np.bool_ | bool):
+        return bool(value)
+    if isinstance(value, np.integer):
+        return int(value)
+    if isinstance(value, np.floating):
+        return float(value)
+    return value
+
+
+def _unplain(value, arrays):
+    if isinstance(value, dict):
+        if set(value) == {"__array__"}:
+            return arrays[value["__array__"]]
+        return {k: _unplain(v, arrays) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_unplain(v, arrays) for v in value]
+    return value
+
+
+def encode_part(part: dict) -> tuple[str, dict]:
+    arrays: dict = {}
+    meta = json.dumps(_plain(part, arrays))
+    return meta, arrays
+
+
+def decode_part(meta: str, arrays: dict) -> dict:
+    return _unplain(json.loads(meta), arrays)
+
+
+def save_group_part(path: Path, part: dict) -> None:
+    """One group's result in one mode as a pickle-free ``.npz`` (JSON `meta` + arrays),
+    written atomically: a reader finds the complete file or none."""
+    meta, arrays = encode_part(part)
+    atomic_savez(path, meta=np.frombuffer(meta.encode(), dtype=np.uint8), **arrays)
+
+
+def load_group_part(path: Path, fingerprint: dict) -> tuple[dict | None, str | None]:
+    """The cached part at `path` if its fingerprint is `fingerprint`; else None and why
+    (None when there is no file)."""
+    if not path.is_file():
+        return None, None
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files if k != "meta"}
+            meta = z["meta"].tobytes().decode()
+        part = decode_part(meta, arrays)
+        old = part["fingerprint"]
+    except Exception as e:  # a file of an older layout or damaged: recompute it
+        return None, f"cached file unreadable ({type(e).__name__}: {e})"
+    if old != fingerprint:
+        changed = ", ".join(_fingerprint_diff(old, fingerprint))
+        return None, f"cached result has a different fingerprint ({changed})"
+    return part, None
 
 
 # ----------------------------------------------------------------------------- report
@@ -1116,7 +1380,9 @@ def markdown_report(result: ExperimentResult) -> str:
         f"{'all' if cfg.max_grasps is None else f'<= {cfg.max_grasps}'} grasp points x "
         f"{len(cfg.lifts)} lifts ({cfg.lift_step * 1e3:.0f}-{cfg.max_lift * 1e3:.0f} mm) x "
         f"{len(cfg.starts)} starts = {n_cases} acquisitions per mode; "
-        f"{result.seconds:.1f} s with {result.workers} worker(s). Weights: {result.weights}.",
+        f"{result.seconds:.1f} s with {result.workers} worker(s)"
+        f"{_reuse_note(result)}. Weights: {result.weights}.",
+        rest_summary(result),
         f"Reality: {cfg.reality_model}, board/capsule contact, gravity; twin: {cfg.twin_model}, "
         f"no board{', gravity' if cfg.twin_gravity else ''}. "
         f"Depth noise: {'D435 model' if cfg.noise else 'none'}. Median (25th-75th percentile).",
@@ -1141,6 +1407,31 @@ def markdown_report(result: ExperimentResult) -> str:
         lines += done_when(result, mode)
         lines.append("")
     return "\n".join(lines) + "\n"
+
+
+def _reuse_note(result: ExperimentResult) -> str:
+    if not result.reused:
+        return ""
+    total = len(result.groups) * len(result.modes)
+    return f" ({result.reused} of {total} group results reused from the output folder)"
+
+
+def rest_summary(result: ExperimentResult) -> str:
+    """How many rest equilibria (lift 0: gravity, contact, grasp closed) converged."""
+    rest = [r for g in result.groups for r in g.rest]
+    failed = [r for r in rest if not r["rest_converged"]]
+    text = (
+        f"Rest equilibria (lift 0 with gravity and board/capsule contact, the AVE reference): "
+        f"{len(rest) - len(failed)} of {len(rest)} converged"
+    )
+    if rest:
+        text += f", largest rest displacement {max(r['rest_max_mm'] for r in rest):.3f} mm"
+    if failed:
+        names = ", ".join(
+            f"{r['phantom']}-c{r['config']}-{r['start']} grasp {r['grasp']}" for r in failed
+        )
+        text += f"; failed (AVE at rest against the undeformed mesh): {names}"
+    return text + "."
 
 
 def csv_text(result: ExperimentResult) -> str:
@@ -1171,8 +1462,10 @@ def draw_figures(result: ExperimentResult, count: int = 3) -> tuple[bytes | None
 
     from dissect_env.viz import draw_surface
 
-    payloads = [f for g in result.groups for f in g.figures][:count]
-    by_key = {f["key"]: f for g in result.groups for f in g.figures}
+    first = result.modes[0]
+    figures = [f for g in result.groups for f in g.figures if f.get("mode") == first]
+    payloads = figures[:count]
+    by_key = {f["key"]: f for f in figures}
     inters = [
         (r, by_key[f"{r['phantom']}-c{r['config']}-{r['start']}"])
         for r in result.intersections
@@ -1284,12 +1577,18 @@ def runtime_summary(result: ExperimentResult) -> str:
     """Measured runtime, and the full grid's extrapolated from the per-acquisition time."""
     n = len(enumerate_cases(result.config))
     full = len(enumerate_cases(ExperimentConfig()))
-    per = result.seconds / max(n, 1)
     label = "quick subset" if result.quick else "grid"
     text = (
         f"banet phantoms: {label} of {n} acquisitions x {len(result.modes)} mode(s) took "
-        f"{result.seconds:.1f} s with {result.workers} worker(s) ({per:.2f} s per acquisition)"
+        f"{result.seconds:.1f} s with {result.workers} worker(s)"
     )
+    if result.reused:
+        # Per acquisition from the groups' own compute times (cached ones included).
+        per = sum(g.seconds for g in result.groups) / max(n, 1)
+        text += f"{_reuse_note(result)}; computing took {per:.2f} s per acquisition on one worker"
+    else:
+        per = result.seconds / max(n, 1)
+        text += f" ({per:.2f} s per acquisition)"
     if n != full:
         text += f"; the full grid ({full} acquisitions) would take about {per * full / 60:.0f} min"
     return text

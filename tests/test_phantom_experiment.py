@@ -214,3 +214,83 @@ def test_board_contact_predicted_attached_shows_in_the_metrics():
     assert rec["contact_as_attached"] > 0.5  # most pressed bottom nodes are predicted fixed
     assert rec["tpr"] == 1.0 and 0.0 < rec["dsc"] < 1.0  # over-predicted: TPR 1, DSC below
     assert np.isfinite(rec["ave_mm"]) and np.isfinite(rec["ave_same_mm"])
+
+
+def _tiny():
+    # 2 groups (flat, pre-deformed) x 2 grasps x one 20 mm lift, intersection there too.
+    return quick_config().replace(max_lift=0.02, report_lifts=(0.02,), intersection_lift=0.02)
+
+
+def test_interrupted_run_resumes_to_the_same_table(tmp_path, monkeypatch):
+    import banet.phantom_experiment as pe
+
+    cfg = _tiny()
+    kw = {"random_weights": True, "mode": "oracle", "progress": False}
+    whole = pe.run_experiment(cfg, out=tmp_path / "a", **kw)
+    calls = []
+    real = pe.run_group
+
+    def dies_after_one(group, *args, **kwargs):
+        if calls:
+            raise KeyboardInterrupt  # the run is stopped during the second group
+        calls.append(group.key)
+        return real(group, *args, **kwargs)
+
+    monkeypatch.setattr(pe, "run_group", dies_after_one)
+    with pytest.raises(KeyboardInterrupt):
+        pe.run_experiment(cfg, out=tmp_path / "b", **kw)
+    assert [p.name for p in (tmp_path / "b" / "groups").iterdir()] == ["circle-c0-flat-oracle.npz"]
+    monkeypatch.setattr(
+        pe, "run_group", lambda g, *a, **k: (calls.append(g.key), real(g, *a, **k))[1]
+    )
+    logs = []
+    resumed = pe.run_experiment(cfg, out=tmp_path / "b", log=logs.append, **kw)
+    assert calls == ["circle-c0-flat", "circle-c0-predeformed"]  # only the missing group
+    assert resumed.reused == 1 and any("reusing 1 of 2" in t for t in logs)
+    assert pe.csv_text(resumed) == pe.csv_text(whole)
+    assert pe.table_rows(resumed, "oracle") == pe.table_rows(whole, "oracle")
+    assert pe.rest_summary(resumed) == pe.rest_summary(whole)
+    # A changed setting invalidates the cache (and says which); unchanged ones are reused.
+    calls.clear()
+    logs.clear()
+    pe.run_experiment(cfg.replace(seed=1), out=tmp_path / "b", log=logs.append, **kw)
+    assert calls == ["circle-c0-flat", "circle-c0-predeformed"]
+    assert sum("different fingerprint (config.seed, weights)" in t for t in logs) == 2
+    calls.clear()
+    again = pe.run_experiment(cfg.replace(seed=1), out=tmp_path / "b", **kw)
+    assert calls == [] and again.reused == 2
+    pe.run_experiment(cfg.replace(seed=1), out=tmp_path / "b", fresh=True, **kw)
+    assert calls == ["circle-c0-flat", "circle-c0-predeformed"]
+
+
+def test_fingerprint_covers_what_a_group_depends_on():
+    from banet.phantom_experiment import group_fingerprint
+
+    cfg, g = _tiny(), Group("circle", 0, "flat", (0, 1))
+    fp = group_fingerprint(cfg, g, "oracle", "random-weights:seed=0")
+    assert fp == group_fingerprint(cfg.replace(phantoms=PHANTOM_NAMES), g, "oracle", fp["weights"])
+    for other in (
+        group_fingerprint(cfg.replace(edge_length=0.005), g, "oracle", fp["weights"]),
+        group_fingerprint(cfg.replace(twin_model="stvk"), g, "oracle", fp["weights"]),
+        group_fingerprint(cfg, g, "estimated", fp["weights"]),
+        group_fingerprint(cfg, Group("circle", 0, "flat", (0,)), "oracle", fp["weights"]),
+        group_fingerprint(cfg, g, "oracle", "sha256:00"),
+    ):
+        assert other != fp
+
+
+@pytest.mark.parametrize("start", ["flat", "predeformed"])
+def test_rest_equilibrium_converges_and_is_the_ave_reference(start):
+    # Before the contact gaps were measured from rest, every pre-deformed rest solve (and
+    # some flat ones: rectangle c1) failed and the AVE used the undeformed mesh.
+    from banet.phantom_experiment import rest_equilibrium
+
+    name, c = ("circle", 0) if start == "predeformed" else ("rectangle", 1)
+    cfg = quick_config()
+    setup = make_setup(Group(name, c, start, (0, 1)), cfg)
+    for slot in (0, 1):
+        rest = rest_equilibrium(setup, slot)
+        assert rest.converged, rest.info["rest_message"]
+        assert 0 < rest.info["rest_max_mm"] < 0.1  # gravity presses it on by microns
+        assert not rest.displacement[setup.grasped[slot]].any()  # the grasp holds its nodes
+        assert setup.obstacle.gap(setup.mesh.nodes + rest.displacement).min() >= -TOL

@@ -198,3 +198,79 @@ def test_obstacle_rejects_bad_input():
         Obstacle.board(stiffness=-1.0)
     with pytest.raises(ValueError, match="obstacle"):
         BoundaryConditions(obstacle="board")
+
+
+def test_draped_phantom_rests_on_capsule_and_board():
+    # Lift 0: stitched, grasp closed, gravity, capsule and board. The gap used to be formed
+    # from absolute float32 positions (~1e-9 m lost, ~1e-4 N per node: a node's weight) and
+    # this solve stalled at a relative residual of 0.26.
+    mesh, spec, fixed, grasp, capsule = _circle_lift(True)
+    mat = Material(spec.young, 0.45, model="neohookean_log", density=1070.0)
+    solver = StaticSolver(mesh, mat)
+    g = np.array([0.0, 0.0, -9.81])
+    bcs = displacement_grasp(mesh, fixed, grasp, (0, 0, 0), g, obstacle=capsule)
+    res = solver.solve(bcs)
+    assert res.converged, res.message
+    assert np.abs(res.displacement).max() < 1e-4  # gravity only presses it on
+    weight = nodal_weights(mesh, mat.density, g)
+    held = np.union1d(fixed, grasp)
+    reaction = solver.internal_forces(res.displacement).astype(np.float64) - weight
+    fc = res.contact_force.astype(np.float64)
+    total = -weight[:, 2].sum()
+    assert fc[:, 2].sum() + reaction[held, 2].sum() == pytest.approx(total, rel=2e-3)
+    assert fc[:, 2].sum() > 0.8 * total  # the support carries it, not the stitches
+
+
+def test_contact_force_keeps_float32_precision_far_from_the_origin():
+    # A slab draped on a slope 3 cm up, 5 cm off the origin (nodes mid-cell of the height
+    # field's grid), slid by microns along it and pressed 10 nm in. Gaps formed from the
+    # absolute float32 positions were off by ~1e-9 m here, the force by 10-50 %.
+    mesh = box_mesh((0.02, 0.02, 0.004), (4, 4, 1), origin=(0.040125, 0.040125, 0.0))
+    slope = (0.6, -0.3)
+
+    def height(xy):
+        return 0.03 + slope[0] * (xy[:, 0] - 0.05) + slope[1] * (xy[:, 1] - 0.05)
+
+    rest = mesh.nodes.copy()
+    rest[:, 2] += height(rest[:, :2].astype(np.float64)).astype(np.float32)
+    mesh = type(mesh).from_arrays(rest, mesh.tets)
+    ob = Obstacle.from_height_function(height, (0.035, 0.065, 0.035, 0.065), plane=False)
+    x = mesh.nodes.astype(np.float64)
+    h0, on = ob.height_at(x[:, :2])
+    bottom = np.flatnonzero(on & (np.abs(x[:, 2] - h0) < 1e-6))
+    assert bottom.size == 25
+    u = np.random.default_rng(0).normal(scale=2e-6, size=rest.shape).astype(np.float32)
+    h1 = ob.height_at(x[bottom, :2] + u[bottom, :2])[0]
+    u[:, 2] = 0.0
+    u[bottom, 2] = h1 - h0[bottom] - 1e-8
+    solver = StaticSolver(mesh, Material(10e3, 0.4, model="neohookean"))
+    fc = solver.contact_forces(u, BoundaryConditions(obstacle=ob)).astype(np.float64)
+    k = solver.engine.k_node.numpy().astype(np.float64)[bottom]
+    gap = u[bottom, 2].astype(np.float64) - (h1 - h0[bottom])  # measured from rest
+    assert (gap < 0).all()
+    want = -k * gap  # -k g (-h_x, -h_y, 1)
+    np.testing.assert_allclose(fc[bottom, 2], want, rtol=1e-3)
+    np.testing.assert_allclose(fc[bottom, 0], -slope[0] * want, rtol=1e-3)
+    np.testing.assert_allclose(fc[bottom, 1], -slope[1] * want, rtol=1e-3)
+
+
+@pytest.mark.parametrize("z0", [5e-11, 0.0, -5e-11])
+def test_plate_resting_on_the_board_feels_it_from_the_first_step(z0):
+    # The rectangle phantom's flat bottom is meshed 6e-11 m above the board: a node within
+    # the tolerance above the board rests on it as one below does, and a gap of exactly 0
+    # counts as contact for the Hessian. Else the first Newton step is the plate's sag held
+    # at three corners (cm), which 20 halvings of the line search do not shorten enough.
+    mesh = box_mesh((0.06, 0.04, 0.005), (12, 8, 1), origin=(-0.03, -0.02, z0))
+    x = mesh.nodes.astype(np.float64)
+    corners = [(-0.03, -0.02, 0.0), (0.03, -0.02, 0.0), (-0.03, 0.02, 0.0)]
+    fixed = np.array([np.argmin(np.linalg.norm(x - np.array(c), axis=1)) for c in corners])
+    mat = Material(5e4, 0.45, model="neohookean_log", density=1070.0)
+    g = (0.0, 0.0, -9.81)
+    board = Obstacle.board(stiffness=1000.0)
+    res = StaticSolver(mesh, mat).solve(
+        BoundaryConditions(fixed_nodes=fixed, gravity=g, obstacle=board)
+    )
+    assert res.converged, res.message
+    assert res.newton_iterations <= 5
+    weight = -nodal_weights(mesh, mat.density, np.asarray(g))[:, 2].sum()
+    assert res.contact_force[:, 2].sum() > 0.9 * weight

@@ -14,10 +14,23 @@ k_n grad g_s grad g_s^T: exact for the plane; for the height field the curvature
 is dropped (Gauss-Newton: what remains is positive semidefinite, and g is tiny where it acts).
 
 A tissue whose rest shape lies on the obstacle (a phantom draped over the capsule) is free of
-contact force at rest: a node that starts at most `tolerance` below a surface (the grid of a
-height field cuts slightly into the exact shape it samples; float32 rounding puts a flat bottom
-1e-11 m under the board) has its gap to that surface measured from its rest depth. Nodes that
-start deeper are pushed out.
+contact force at rest: a node that starts within `tolerance` of a surface, below or above it
+(the bilinear grid of a height field cuts into the exact shape it samples where that is
+concave and lies under it where convex, by microns on the capsule; float32 rounding puts a
+flat bottom 1e-11 m under or over the board), has its gap to that surface measured from its
+rest position: it rests on it. Nodes that start deeper are pushed out. A gap of exactly zero
+counts as in contact for the Hessian, so a resting tissue feels the obstacle from the first
+Newton step (without it that step is the unsupported sag, centimetres, which no line search
+shortens to the microns gravity really moves the tissue at rest).
+
+Precision. Every gap is formed from the rest state, computed once in float64, plus the
+displacement: g = g(X) + u_z - (h(X + u) - h(X)), the height difference from the shift
+within the grid cell (`kernels.height_field`), so it keeps the relative precision of u. The
+gap of the absolute position X + u lost ~1e-9 m to cancellation (float32 coordinates of
+several cm), i.e. ~1e-4 N of penalty force per node at k_n ~ 1e5 N/m -- about a node's
+weight: a phantom draped over the capsule could not balance its weight at rest (Newton
+stalled at a relative residual of 0.26; kernel and float64 contact forces differed by half
+their size), and the 1 mm lift failed likewise.
 
 The node stiffness is k_n = stiffness * (2 mu + lam) * V_n^(1/3), V_n the node's share of the
 rest volume: a multiple of what an element of that size resists with, so that the penetration,

@@ -685,47 +685,65 @@ def direction_measures(
 
 
 # --------------------------------------------------------------------------- contact
+# Gaps are measured from the rest state, whose gap (plane and height field), grid cell and
+# position in it are computed once in float64 (`Engine.set_obstacles`): a gap formed from the
+# absolute position X + u (coordinates of several cm, float32 spacing 2-4e-9 m) and the
+# absolute surface height lost ~1e-9 m to cancellation, and the penalty force k g with it
+# (k ~ 1e5 N/m: ~1e-4 N, the weight of a node) -- a phantom draped over the capsule could not
+# balance its weight at rest. Measured from rest, the gap keeps the relative precision of u.
 @wp.func
 def height_field(
-    x: wp.vec3,
+    u: wp.vec3,
+    cell: wp.vec2i,
+    frac: wp.vec2,
+    rest_on: int,
     off: int,
     nx: int,
     ny: int,
-    org: wp.vec2,
     dx: float,
     vals: wp.array(dtype=float),
 ) -> wp.vec4:
-    """(on the grid: 1 or 0, h, dh/dx, dh/dy) of the bilinear height field at x's (x, y)."""
-    fx = (x[0] - org[0]) / dx
-    fy = (x[1] - org[1]) / dx
-    if fx < 0.0 or fy < 0.0 or fx > float(nx - 1) or fy > float(ny - 1):
+    """(on the grid: 1 or 0, dh, dh/dx, dh/dy) of the bilinear height field at X + u, where
+    X lies in grid cell `cell` at fractional position `frac`; dh = h(X + u) - h(X) when X is
+    on the grid (`rest_on`), else h(X + u) itself."""
+    sx = u[0] / dx
+    sy = u[1] / dx
+    fx = frac[0] + sx
+    fy = frac[1] + sy
+    ox = wp.floor(fx)
+    oy = wp.floor(fy)
+    i = cell[0] + int(ox)
+    j = cell[1] + int(oy)
+    tx = fx - ox
+    ty = fy - oy
+    if i == nx - 1 and tx == 0.0:  # the grid's upper edges belong to its last cells
+        i = nx - 2
+        tx = 1.0
+    if j == ny - 1 and ty == 0.0:
+        j = ny - 2
+        ty = 1.0
+    if i < 0 or j < 0 or i > nx - 2 or j > ny - 2:
         return wp.vec4()
-    i = wp.min(int(wp.floor(fx)), nx - 2)
-    j = wp.min(int(wp.floor(fy)), ny - 2)
-    tx = fx - float(i)
-    ty = fy - float(j)
     h00 = vals[off + i * ny + j]
-    h10 = vals[off + (i + 1) * ny + j]
-    h01 = vals[off + i * ny + j + 1]
-    h11 = vals[off + (i + 1) * ny + j + 1]
-    h = (1.0 - tx) * ((1.0 - ty) * h00 + ty * h01) + tx * ((1.0 - ty) * h10 + ty * h11)
-    hx = ((1.0 - ty) * (h10 - h00) + ty * (h11 - h01)) / dx
-    hy = ((1.0 - tx) * (h01 - h00) + tx * (h11 - h10)) / dx
-    return wp.vec4(1.0, h, hx, hy)
-
-
-@wp.func
-def plane_gap(
-    x: wp.vec3,
-    ts: int,
-    plane_on: wp.array(dtype=int),
-    plane_p: wp.array(dtype=wp.vec3),
-    plane_n: wp.array(dtype=wp.vec3),
-) -> float:
-    """Signed distance above tissue ts's plane (+inf without one)."""
-    if plane_on[ts] == 0:
-        return wp.inf
-    return wp.dot(plane_n[ts], x - plane_p[ts])
+    a = vals[off + (i + 1) * ny + j] - h00
+    b = vals[off + i * ny + j + 1] - h00
+    c = vals[off + (i + 1) * ny + j + 1] - h00 - a - b
+    hx = (a + c * ty) / dx
+    hy = (b + c * tx) / dx
+    if rest_on == 0:
+        return wp.vec4(1.0, h00 + a * tx + b * ty + c * tx * ty, hx, hy)
+    if i == cell[0] and j == cell[1]:
+        # In the rest cell: the bilinear difference from the shift itself (no cancellation).
+        dh = a * sx + b * sy + c * (frac[0] * sy + frac[1] * sx + sx * sy)
+        return wp.vec4(1.0, dh, hx, hy)
+    # Another cell: both heights relative to the rest cell's first corner.
+    r = vals[off + cell[0] * ny + cell[1]]
+    a0 = vals[off + (cell[0] + 1) * ny + cell[1]] - r
+    b0 = vals[off + cell[0] * ny + cell[1] + 1] - r
+    c0 = vals[off + (cell[0] + 1) * ny + cell[1] + 1] - r - a0 - b0
+    h_rest = a0 * frac[0] + b0 * frac[1] + c0 * frac[0] * frac[1]
+    dh = (h00 - r) + a * tx + b * ty + c * tx * ty - h_rest
+    return wp.vec4(1.0, dh, hx, hy)
 
 
 @wp.func
@@ -742,22 +760,22 @@ def penalty_increment(g0: float, dg: float) -> float:
 
 @wp.kernel
 def eval_contact(
-    rest: wp.array(dtype=wp.vec3),
     u: wp.array(dtype=wp.vec3),
     node_tissue: wp.array(dtype=int),
     tissue_active: wp.array(dtype=int),
     constrained: wp.array(dtype=int),
     k_node: wp.array(dtype=float),
     plane_on: wp.array(dtype=int),
-    plane_p: wp.array(dtype=wp.vec3),
     plane_n: wp.array(dtype=wp.vec3),
     hf_off: wp.array(dtype=int),
     hf_nx: wp.array(dtype=int),
     hf_ny: wp.array(dtype=int),
-    hf_org: wp.array(dtype=wp.vec2),
     hf_dx: wp.array(dtype=float),
     hf_vals: wp.array(dtype=float),
-    rest_off: wp.array(dtype=wp.vec2),
+    rest_gap: wp.array(dtype=wp.vec2),
+    rest_cell: wp.array(dtype=wp.vec2i),
+    rest_frac: wp.array(dtype=wp.vec2),
+    rest_on: wp.array(dtype=int),
     resid: wp.array(dtype=wp.vec3),
     force: wp.array(dtype=wp.vec3),
     stiff: wp.array(dtype=wp.mat33),
@@ -765,7 +783,12 @@ def eval_contact(
 ):
     """Penalty energy, force on the tissue and Hessian block of each free node; the energy
     gradient is added to the residual. A gap of exactly zero counts as in contact for the
-    Hessian, so a tissue resting on the obstacle feels its stiffness from the first step."""
+    Hessian (energy and force are zero there), so a tissue resting on the obstacle (every
+    rest node within `tolerance` of it has gap 0 at rest) feels its stiffness from the first
+    step: without it the first Newton step at rest is the unsupported sag (cm), which the
+    line search cannot shorten to the um the tissue really moves. `rest_gap` holds each
+    node's plane and height-field gap at rest (less its rest offset; the height field's with
+    h(X) only where X is on the grid, see `height_field`)."""
     n = wp.tid()
     ts = node_tissue[n]
     if tissue_active[ts] == 0:
@@ -776,21 +799,25 @@ def eval_contact(
         stiff[n] = wp.mat33()
         energy[n] = 0.0
         return
-    x = rest[n] + u[n]
+    un = u[n]
     e = 0.0
     g = wp.vec3()
     kk = wp.mat33()
-    off = rest_off[n]
-    gp = plane_gap(x, ts, plane_on, plane_p, plane_n) - off[0]
-    if gp < 0.0:
+    g0 = rest_gap[n]
+    if plane_on[ts] != 0:
         nrm = plane_n[ts]
-        e += gp * gp
-        g += gp * nrm
-        kk += wp.outer(nrm, nrm)
+        gp = g0[0] + wp.dot(nrm, un)
+        if gp <= 0.0:
+            e += gp * gp
+            g += gp * nrm
+            kk += wp.outer(nrm, nrm)
     if hf_nx[ts] > 0:
-        hf = height_field(x, hf_off[ts], hf_nx[ts], hf_ny[ts], hf_org[ts], hf_dx[ts], hf_vals)
-        gh = x[2] - hf[1] - off[1]
-        if hf[0] > 0.0 and gh < 0.0:
+        cell = rest_cell[n]
+        frac = rest_frac[n]
+        on = rest_on[n]
+        hf = height_field(un, cell, frac, on, hf_off[ts], hf_nx[ts], hf_ny[ts], hf_dx[ts], hf_vals)
+        gh = g0[1] + un[2] - hf[1]
+        if hf[0] > 0.0 and gh <= 0.0:
             dg = wp.vec3(-hf[2], -hf[3], 1.0)
             e += gh * gh
             g += gh * dg
@@ -802,39 +829,7 @@ def eval_contact(
 
 
 @wp.kernel
-def rest_gaps(
-    rest: wp.array(dtype=wp.vec3),
-    node_tissue: wp.array(dtype=int),
-    plane_on: wp.array(dtype=int),
-    plane_p: wp.array(dtype=wp.vec3),
-    plane_n: wp.array(dtype=wp.vec3),
-    hf_off: wp.array(dtype=int),
-    hf_nx: wp.array(dtype=int),
-    hf_ny: wp.array(dtype=int),
-    hf_org: wp.array(dtype=wp.vec2),
-    hf_dx: wp.array(dtype=float),
-    hf_vals: wp.array(dtype=float),
-    out: wp.array(dtype=wp.vec2),
-):
-    """Plane and height-field gaps of the rest positions (0 where a surface does not apply),
-    with the same float32 arithmetic as the contact kernels at zero displacement."""
-    n = wp.tid()
-    ts = node_tissue[n]
-    x = rest[n]
-    gp = 0.0
-    if plane_on[ts] != 0:
-        gp = plane_gap(x, ts, plane_on, plane_p, plane_n)
-    gh = 0.0
-    if hf_nx[ts] > 0:
-        hf = height_field(x, hf_off[ts], hf_nx[ts], hf_ny[ts], hf_org[ts], hf_dx[ts], hf_vals)
-        if hf[0] > 0.0:
-            gh = x[2] - hf[1]
-    out[n] = wp.vec2(gp, gh)
-
-
-@wp.kernel
 def contact_increment(
-    rest: wp.array(dtype=wp.vec3),
     u: wp.array(dtype=wp.vec3),
     d: wp.array(dtype=wp.vec3),
     node_tissue: wp.array(dtype=int),
@@ -843,15 +838,16 @@ def contact_increment(
     constrained: wp.array(dtype=int),
     k_node: wp.array(dtype=float),
     plane_on: wp.array(dtype=int),
-    plane_p: wp.array(dtype=wp.vec3),
     plane_n: wp.array(dtype=wp.vec3),
     hf_off: wp.array(dtype=int),
     hf_nx: wp.array(dtype=int),
     hf_ny: wp.array(dtype=int),
-    hf_org: wp.array(dtype=wp.vec2),
     hf_dx: wp.array(dtype=float),
     hf_vals: wp.array(dtype=float),
-    rest_off: wp.array(dtype=wp.vec2),
+    rest_gap: wp.array(dtype=wp.vec2),
+    rest_cell: wp.array(dtype=wp.vec2i),
+    rest_frac: wp.array(dtype=wp.vec2),
+    rest_on: wp.array(dtype=int),
     out: wp.array2d(dtype=float),
 ):
     """Rows 0, 1: the penalty energy change of each node from u to u + step * d, and its size."""
@@ -862,28 +858,32 @@ def contact_increment(
     k = k_node[n]
     if tissue_active[ts] == 0 or constrained[n] != 0 or k == 0.0:
         return
-    x = rest[n] + u[n]
+    un = u[n]
     dx = tissue_step[ts] * d[n]
-    off = rest_off[n]
+    g0 = rest_gap[n]
     de = 0.0
     if plane_on[ts] != 0:
-        de += penalty_increment(
-            plane_gap(x, ts, plane_on, plane_p, plane_n) - off[0], wp.dot(plane_n[ts], dx)
-        )
+        nrm = plane_n[ts]
+        de += penalty_increment(g0[0] + wp.dot(nrm, un), wp.dot(nrm, dx))
     if hf_nx[ts] > 0:
-        h0 = height_field(x, hf_off[ts], hf_nx[ts], hf_ny[ts], hf_org[ts], hf_dx[ts], hf_vals)
-        h1 = height_field(x + dx, hf_off[ts], hf_nx[ts], hf_ny[ts], hf_org[ts], hf_dx[ts], hf_vals)
+        cell = rest_cell[n]
+        frac = rest_frac[n]
+        on = rest_on[n]
+        h0 = height_field(un, cell, frac, on, hf_off[ts], hf_nx[ts], hf_ny[ts], hf_dx[ts], hf_vals)
+        h1 = height_field(
+            un + dx, cell, frac, on, hf_off[ts], hf_nx[ts], hf_ny[ts], hf_dx[ts], hf_vals
+        )
         # Off the grid the height field does not constrain: its gap there counts as +inf.
-        g0 = wp.inf
-        g1 = wp.inf
+        ga = wp.inf
+        gb = wp.inf
         if h0[0] > 0.0:
-            g0 = x[2] - h0[1] - off[1]
+            ga = g0[1] + un[2] - h0[1]
         if h1[0] > 0.0:
-            g1 = x[2] + dx[2] - h1[1] - off[1]
+            gb = g0[1] + un[2] + dx[2] - h1[1]
         if h0[0] > 0.0 and h1[0] > 0.0:
-            de += penalty_increment(g0, dx[2] - (h1[1] - h0[1]))
+            de += penalty_increment(ga, dx[2] - (h1[1] - h0[1]))
         else:
-            de += wp.min(g1, 0.0) * wp.min(g1, 0.0) - wp.min(g0, 0.0) * wp.min(g0, 0.0)
+            de += wp.min(gb, 0.0) * wp.min(gb, 0.0) - wp.min(ga, 0.0) * wp.min(ga, 0.0)
     de *= 0.5 * k
     out[0, n] = de
     out[1, n] = wp.abs(de)

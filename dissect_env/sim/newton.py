@@ -370,30 +370,65 @@ class Engine:
 
     # ------------------------------------------------------------------ contact
     def set_obstacles(self, obstacles: list[Obstacle | None]) -> None:
-        """Per-tissue obstacle parameters and node penalty stiffnesses for the next solves."""
-        d, T = self.device, self.T
+        """Per-tissue obstacle parameters, node penalty stiffnesses and rest gaps for the next
+        solves.
+
+        The kernels measure every gap from the rest state (`kernels.height_field`): here, in
+        float64, each node's plane and height-field gap at rest, and its height-field cell and
+        position in it. A rest node within `tolerance` of a surface, below or above it, lies
+        on it: its gap is measured from there (see `dissect_env.sim.contact`). Deeper ones are
+        pushed out; higher ones fall onto it.
+        """
+        d, T, N = self.device, self.T, self.N
         offsets = self.topo.node_offsets
-        k_node = np.zeros(self.N)
+        rest = np.asarray(self.topo.nodes, dtype=np.float64)
+        k_node = np.zeros(N)
         plane_on = np.zeros(T, np.int32)
-        plane_p = np.zeros((T, 3), np.float32)
         plane_n = np.zeros((T, 3), np.float32)
         hf_off, hf_nx, hf_ny = (np.zeros(T, np.int32) for _ in range(3))
-        hf_org = np.zeros((T, 2), np.float32)
         hf_dx = np.ones(T, np.float32)
         grids = [np.zeros(1, np.float32)]
+        rest_gap = np.zeros((N, 2))
+        rest_cell = np.zeros((N, 2), np.int32)
+        rest_frac = np.zeros((N, 2))
+        rest_on = np.zeros(N, np.int32)
         start = 1
         for i, ob in enumerate(obstacles):
             if ob is None:
                 continue
             sl = slice(offsets[i], offsets[i + 1])
+            x = rest[sl]
             k_node[sl] = ob.stiffness * self.stiffness_scale[i] * self.node_len[sl]
             if ob.plane_point is not None:
-                plane_on[i], plane_p[i], plane_n[i] = 1, ob.plane_point, ob.plane_normal
+                plane_on[i], plane_n[i] = 1, ob.plane_normal
+                normal = ob.plane_normal.astype(np.float64)
+                rest_gap[sl, 0] = (x - ob.plane_point.astype(np.float64)) @ normal
             if ob.heights is not None:
-                hf_off[i], (hf_nx[i], hf_ny[i]) = start, ob.heights.shape
-                hf_org[i], hf_dx[i] = ob.grid_origin, ob.grid_spacing
+                nx, ny = ob.heights.shape
+                hf_off[i], hf_nx[i], hf_ny[i] = start, nx, ny
+                hf_dx[i] = ob.grid_spacing
                 grids.append(ob.heights.ravel())
                 start += ob.heights.size
+                h, on = ob.height_at(x[:, :2])
+                f = (x[:, :2] - ob.grid_origin.astype(np.float64)) / ob.grid_spacing
+                cell = np.floor(f)
+                # On the grid, the upper edges belong to the last cells (as in height_at).
+                cell[on] = np.minimum(cell[on], np.array([nx - 2, ny - 2], dtype=np.float64))
+                frac = f - cell
+                rest_cell[sl] = cell.astype(np.int32)
+                rest_frac[sl] = frac
+                rest_on[sl] = on
+                rest_gap[sl, 1] = np.where(on, x[:, 2] - h, x[:, 2])
+        tol = np.zeros(N)
+        for i, ob in enumerate(obstacles):
+            if ob is not None:
+                tol[offsets[i] : offsets[i + 1]] = ob.tolerance
+        measured = rest_gap.copy()
+        measured[:, 1] = np.where(rest_on != 0, measured[:, 1], 0.0)  # off the grid: no gap
+        rest_offset = np.where(np.abs(measured) <= tol[:, None], measured, 0.0)
+        rest_gap -= rest_offset
+        # float32 fractions just below 1 would round to 1: keep them in their cell.
+        rest_frac = np.minimum(rest_frac, np.nextafter(np.float32(1), np.float32(0)))
         self.tissue_contact = np.array([ob is not None for ob in obstacles], dtype=bool)
         self.contact_on = bool(self.tissue_contact.any())
         self.obstacles = list(obstacles)
@@ -402,31 +437,19 @@ class Engine:
             return wp.array(np.ascontiguousarray(a), dtype=dtype, device=d)
 
         self.k_node = arr(k_node.astype(np.float32), float)
-        obstacle_args = [
+        self.obstacle_args = [
             arr(plane_on, int),
-            arr(plane_p, wp.vec3),
             arr(plane_n, wp.vec3),
             arr(hf_off, int),
             arr(hf_nx, int),
             arr(hf_ny, int),
-            arr(hf_org, wp.vec2),
             arr(hf_dx, float),
             arr(np.concatenate(grids).astype(np.float32), float),
+            arr(rest_gap.astype(np.float32), wp.vec2),
+            arr(rest_cell, wp.vec2i),
+            arr(rest_frac.astype(np.float32), wp.vec2),
+            arr(rest_on, int),
         ]
-        # A rest node up to `tolerance` below a surface (a height field sampled on a grid cuts
-        # into a tissue draped over the exact shape) has its gap to it measured from there: the
-        # rest shape lies on the obstacle, free of contact force. Deeper ones are pushed out.
-        rest_gap = wp.zeros(self.N, dtype=wp.vec2, device=d)
-        self._launch(
-            kernels.rest_gaps, self.N, [self.rest, self.node_tissue, *obstacle_args, rest_gap]
-        )
-        tol = np.zeros(self.N)
-        for i, ob in enumerate(obstacles):
-            if ob is not None:
-                tol[offsets[i] : offsets[i + 1]] = ob.tolerance
-        g = rest_gap.numpy()
-        g = np.where((g < 0) & (g >= -tol[:, None]), g, 0.0).astype(np.float32)
-        self.obstacle_args = [*obstacle_args, arr(g, wp.vec2)]
 
     def _contact_forces(self) -> None:
         """Penalty forces, energy and Hessian blocks at u; adds the gradient to the residual."""
@@ -434,7 +457,6 @@ class Engine:
             kernels.eval_contact,
             self.N,
             [
-                self.rest,
                 self.u,
                 self.node_tissue,
                 self.active,
@@ -1062,7 +1084,6 @@ class Engine:
                 kernels.contact_increment,
                 self.N,
                 [
-                    self.rest,
                     self.u,
                     self.d,
                     self.node_tissue,
