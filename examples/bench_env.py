@@ -5,7 +5,9 @@ most steps hold the tissue and pay a warm-started FEM solve (random actions rare
 would only time the robot and the camera). One env prints steps/s (resets excluded and
 included) and where a step's time goes; the vector env prints total steps/s over all sub-envs
 (autoresets included: episodes end and restart during the run), the resets, the rebuilds of
-the batched solver and the share of the batched solve. Timings on a shared machine are noisy.
+the batched solver, the share of the batched solve, and the CPU time per sub-env step outside
+the FEM (IK and jaws; the finish: batched sensing, rewards, observations), which sets the pace
+once the solves run on the GPU. Timings on a shared machine are noisy.
 
     python examples/bench_env.py                                   # one env, CPU
     python examples/bench_env.py --vector --num-envs 8             # vector env, CPU
@@ -117,15 +119,22 @@ def bench_vector(args) -> None:
     warm = 3
     steps = grasped = 0
     start = None
+    timers = {name: _Timer(venv, name) for name in ("_begin", "_solve_all")}
+    step_seconds = 0.0
     for k in range(args.steps + warm):
         if k == warm:
             start = time.perf_counter()
             venv.solve_seconds = venv.build_seconds = venv.reset_seconds = 0.0
+            venv.sense_seconds = step_seconds = 0.0
             venv.resets = venv.solver_builds = 0
+            for t in timers.values():
+                t.seconds = 0.0
         actions = np.stack(
             [p.act(split(obs, infos, i)[0], last[i]) for i, p in enumerate(policies)]
         )
+        t0 = time.perf_counter()
         obs, _, term, trunc, infos = venv.step(actions)
+        step_seconds += time.perf_counter() - t0
         for i in range(n):
             o_i, info_i = split(obs, infos, i)
             if term[i] or trunc[i]:
@@ -152,6 +161,18 @@ def bench_vector(args) -> None:
         f"each, {100 * venv.build_seconds / total:4.1f} % of the time)"
     )
     print(f"  batched FEM solve: {100 * venv.solve_seconds / total:5.1f} % of the time")
+    # The CPU work of a vector step outside the FEM (and the rebuilds and resets), per sub-env
+    # step: what sets the pace once the solves are on the GPU.
+    begin = timers["_begin"].seconds
+    fem = timers["_solve_all"].seconds  # batched solve + rebuilds + request packing
+    rest = step_seconds - begin - fem - venv.reset_seconds
+    per = 1e3 / steps
+    print(
+        f"  per sub-env step outside the FEM: {per * (step_seconds - fem - venv.reset_seconds):.3f}"
+        f" ms (IK + jaws {per * begin:.3f}, finish {per * rest:.3f}, of which batched sensing "
+        f"{per * venv.sense_seconds:.3f}); solve calls {per * fem:.3f} ms; policy and bench "
+        f"{per * (total - step_seconds):.3f} ms"
+    )
 
 
 def main(argv: list[str] | None = None) -> None:

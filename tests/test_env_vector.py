@@ -111,6 +111,84 @@ def test_sb3_adapter_trains_ppo():
     assert ended
 
 
+def test_batched_sensing_matches_the_per_env_path(pool):
+    """The batched visibility, strain and surface distance (one ray-cast launch and one pass
+    over all sub-envs) give the per-env path's observations, rewards and infos, across grasps,
+    releases and autoresets onto new tissues."""
+    kwargs = dict(max_episode_steps=12, tissue_pool=pool)  # some episodes end on their own
+    venvs = [TissueRetractionVectorEnv(3, batch_sensing=b, **kwargs) for b in (True, False)]
+    outs = [v.reset(seed=3) for v in venvs]
+    policies = [
+        [ScriptedRetraction(ScriptedConfig(source="oracle")) for _ in range(3)] for _ in "ab"
+    ]
+    for ps, (obs, infos) in zip(policies, outs, strict=True):
+        for i, p in enumerate(ps):
+            p.reset(*_split(obs, infos, i))
+    lasts = [[_split(*o, i)[1] for i in range(3)] for o in outs]
+    rng = np.random.default_rng(0)
+    grasped = resets = 0
+    for step in range(30):
+        acts = np.stack(
+            [p.act(_split(*outs[0], i)[0], lasts[0][i]) for i, p in enumerate(policies[0])]
+        )
+        if step % 7 == 6:  # some random moves and jaw toggles too
+            acts[0] = rng.uniform(-1, 1, 4)
+        results = [v.step(acts) for v in venvs]
+        (oa, ra, ta, tra, ia), (ob, rb, tb, trb, ib) = results
+        np.testing.assert_allclose(ra, rb, rtol=1e-9, atol=1e-12)
+        np.testing.assert_array_equal(ta, tb)
+        np.testing.assert_array_equal(tra, trb)
+        for k in oa:
+            np.testing.assert_array_equal(oa[k], ob[k])
+        for a, b in ((ia, ib), (ia.get("final_info", {}), ib.get("final_info", {}))):
+            assert set(a) == set(b)
+            for key in ("exposure", "max_strain", "surface_distance", "visible_fraction"):
+                if key in a:
+                    np.testing.assert_array_equal(a[key], b[key])
+        for ea, eb in zip(venvs[0].envs, venvs[1].envs, strict=True):
+            np.testing.assert_array_equal(ea.visibility.code, eb.visibility.code)
+        grasped += int(ia["is_grasping"].sum())
+        resets += int((ta | tra).sum())
+        for j, (o, _r, te, tr, inf) in enumerate(results):
+            outs[j] = (o, inf)
+            for i in range(3):
+                oi, ii = _split(o, inf, i)
+                if te[i] or tr[i]:
+                    policies[j][i].reset(oi, ii)
+                lasts[j][i] = ii
+    assert grasped >= 5 and resets >= 2
+
+
+def test_batched_strain_and_distance_equal_the_per_env_functions(pool):
+    """The pruned, batched max strain and tip-surface distance are bit for bit those of
+    `GreenStrain.max` and `point_surface_distance`, deformed or at rest."""
+    from dissect_env.envs.geometry import point_surface_distance
+    from dissect_env.envs.vector import _BatchStrain, _BatchSurfaceDistance
+
+    venv = TissueRetractionVectorEnv(4, tissue_pool=pool)
+    venv.reset(seed=1)
+    envs = venv.envs
+    strain, dist = _BatchStrain(), _BatchSurfaceDistance()
+    rng = np.random.default_rng(2)
+    for rnd in range(4):
+        for k, e in enumerate(envs):
+            if (rnd + k) % 3:  # some stay at rest (the cached path)
+                e.u = (rng.normal(size=e.u.shape) * 0.002 * rnd).astype(np.float32)
+            else:
+                e.u = e._u_rest.copy()
+        tips = rng.uniform(-0.04, 0.04, size=(len(envs), 3))
+        positions = [e.positions for e in envs]
+        got = strain.max(envs, positions)
+        want = [e._strain.max(x) for e, x in zip(envs, positions, strict=True)]
+        np.testing.assert_array_equal(got, want)
+        got = dist(envs, positions, tips)
+        want = [
+            point_surface_distance(e.mesh, x, t)
+            for e, x, t in zip(envs, positions, tips, strict=True)
+        ]
+        np.testing.assert_array_equal(got, want)
+
+
 @pytest.fixture(scope="module")
 def pool():
     from dissect_env.envs.tissue_pool import TissuePool

@@ -276,6 +276,46 @@ def test_scene_visibility_follows_refits_of_tissue_and_tool():
     np.testing.assert_array_equal(scene.render(cam).object_id, fresh.object_id)
 
 
+@pytest.mark.parametrize("device", ["cpu", "cuda"])
+def test_batch_visibility_equals_one_query_per_scene(device):
+    from dissect_env.sensing.scene import BatchVisibility
+
+    if device == "cuda" and not wp.is_cuda_available():
+        pytest.skip("no CUDA device")
+    shaft = instrument_mesh((-0.2, 0.0, 0.15), (-0.01, 0.0, 0.06), [(0.01, 0.005, 0.05)])
+    meshes = [slab(), slab(divisions=(6, 8, 2)), slab(size=(0.08, 0.06, 0.03))]
+    cams = [top_camera(), Camera.look_at((0.05, -0.2, 0.4), (0.0, 0.0, 0.0), intrinsics=SMALL)]
+    scenes = []
+    for k, m in enumerate(meshes):
+        scene = Scene(device)
+        scene.set("tissue", m, m.nodes + np.float32([0.0, 0.0, 0.005 * k]))
+        if k != 1:  # scenes with different numbers of objects
+            scene.set("tool", shaft)
+        scene.set("board", board(top=-0.001))
+        scenes.append(scene)
+    batch = BatchVisibility(device)
+    for rnd in range(3):
+        cameras = [cams[(k + rnd) % 2] for k in range(len(scenes))]
+        got = batch(scenes, cameras, "tissue")
+        assert len(got) == len(scenes)
+        for scene, cam, vis in zip(scenes, cameras, got, strict=True):
+            ref = scene.visible_nodes(cam, "tissue")
+            np.testing.assert_array_equal(vis.code, ref.code)
+            np.testing.assert_array_equal(vis.visible, ref.visible)
+            assert vis.fraction == ref.fraction
+        assert any(v.num_visible > 0 for v in got) and any((v.code == 3).any() for v in got)
+        # refit a tissue, then replace one (the packed connectivity is rebuilt)
+        x = meshes[0].nodes + np.float32([0.01, 0.0, 0.02 * (rnd + 1)])
+        scenes[0].update("tissue", x)
+        if rnd == 1:
+            meshes[2] = slab(divisions=(5, 5, 1))
+            scenes[2].set("tissue", meshes[2])
+    with pytest.raises(ValueError, match="cameras"):
+        batch(scenes, cams[:1], "tissue")
+    with pytest.raises(ValueError, match="name"):
+        batch(scenes, [cams[0]] * 3, "board")
+
+
 # ----------------------------------------------------------------------------- shapes
 def enclosed_volume(m: TriangleMesh) -> float:
     p = m.vertices.astype(np.float64)[m.faces]

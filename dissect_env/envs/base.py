@@ -45,7 +45,7 @@ from dissect_env.envs.geometry import point_surface_distance
 from dissect_env.sensing import Scene, board, instrument_mesh
 from dissect_env.sim import BoundaryConditions, Material, SolveResult, SolverOptions, StaticSolver
 from dissect_env.tissue import TetMesh
-from robots import PSM, Camera, base_pose_from_port, tool_points
+from robots import PSM, TOOL_TIP_LENGTH, Camera, base_pose_from_port
 from robots.camera import CameraIntrinsics, D435_DEPTH_848x480
 
 Vec3 = tuple[float, float, float]
@@ -190,26 +190,52 @@ class _ToolShape:
         self.local = [p.vertices.astype(np.float64) for p in self.parts]
 
     def vertices(self, rcm, wrist, jaws) -> np.ndarray:
+        """(V, 3) float32 vertices of one tool (`vertices_batch` with one tool)."""
+        pts = [np.asarray(p, dtype=np.float64)[None] for p in (rcm, wrist, *jaws)]
+        return self.vertices_batch(*pts)[0]
+
+    def vertices_batch(self, rcm, wrist, jaw0, jaw1) -> np.ndarray:
+        """(B, V, 3) float32 vertices of B tools from their points, each (B, 3) float64."""
         out = []
         for local, (a, b) in zip(
-            self.local, [(rcm, wrist), (wrist, jaws[0]), (wrist, jaws[1])], strict=True
+            self.local, [(rcm, wrist), (wrist, jaw0), (wrist, jaw1)], strict=True
         ):
-            axis = np.asarray(b, dtype=np.float64) - a
-            length = max(float(np.linalg.norm(axis)), 1e-9)
-            w = axis / length
-            helper = np.array([1.0, 0.0, 0.0]) if abs(w[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+            axis = b - a
+            length = np.maximum(np.sqrt((axis * axis).sum(axis=1)), 1e-9)
+            w = axis / length[:, None]
+            helper = np.where(
+                (np.abs(w[:, 0]) < 0.9)[:, None], np.array([1.0, 0.0, 0.0]), [0.0, 1.0, 0.0]
+            )
             e1 = np.cross(w, helper)
-            e1 /= np.linalg.norm(e1)
+            e1 /= np.sqrt((e1 * e1).sum(axis=1))[:, None]
             e2 = np.cross(w, e1)
-            z = local[:, 2]
-            z = np.where(z >= 1.0, z - 1.0 + length, np.where(z <= 0.0, z, z * length))
-            out.append(a + local[:, :1] * e1 + local[:, 1:2] * e2 + z[:, None] * w)
-        return np.concatenate(out).astype(np.float32)
+            z = local[None, :, 2]
+            ln = length[:, None]
+            z = np.where(z >= 1.0, z - 1.0 + ln, np.where(z <= 0.0, z, z * ln))
+            out.append(
+                a[:, None]
+                + local[None, :, :1] * e1[:, None]
+                + local[None, :, 1:2] * e2[:, None]
+                + z[..., None] * w[:, None]
+            )
+        return np.concatenate(out, axis=1).astype(np.float32)
 
     def mesh(self, rcm, wrist, jaws):
         from dissect_env.sensing import TriangleMesh
 
         return TriangleMesh(self.vertices(rcm, wrist, jaws), self.faces)
+
+
+def tool_points_batch(frames: np.ndarray, jaw_angles) -> tuple[np.ndarray, ...]:
+    """`robots.tool_points` of B arms: (rcm, wrist, jaw0, jaw1), each (B, 3) float64, from
+    link poses (B, 8, 4, 4) and jaw angles (B,); the same arithmetic, arm by arm."""
+    f = np.asarray(frames, dtype=np.float64)
+    half = [0.5 * float(a) for a in jaw_angles]
+    cos = np.array([math.cos(h) for h in half])[:, None]
+    sin = np.array([math.sin(h) for h in half])[:, None]
+    yaw, along, across = f[:, 6, :3, 3], f[:, 7, :3, 2], f[:, 7, :3, 1]
+    jaws = [yaw + TOOL_TIP_LENGTH * (cos * along + (s * sin) * across) for s in (1.0, -1.0)]
+    return f[:, 0, :3, 3].copy(), f[:, 4, :3, 3].copy(), *jaws
 
 
 _TOOL = _ToolShape()
@@ -366,11 +392,17 @@ class TissueSceneEnv(gym.Env):
         target = np.clip(wanted, lo, hi)
         return target, float(np.linalg.norm(wanted - target))
 
-    def _set_joints(self, q: np.ndarray, target: np.ndarray, excess: float, ik_ok: bool) -> Motion:
+    def _set_joints(
+        self, q: np.ndarray, target: np.ndarray, excess: float, ik_ok: bool, frames=None
+    ) -> Motion:
         """Move the arm to joints `q` (within limits) and report how far the tip is from
-        `target`."""
+        `target`. `frames`, the (8, 4, 4) link poses at `q` (computed here if None), give the
+        tip and are kept for the camera step."""
         self.q = np.asarray(q, dtype=np.float64)
-        self.tip = self._fk(self.q)
+        if frames is None:
+            frames = np.asarray(self.psm.link_poses(self.q[None])[0], dtype=np.float64)
+        self._frames, self._frames_q = frames, self.q.copy()
+        self.tip = frames[7, :3, 3].copy()
         err = float(np.linalg.norm(self.tip - target))
         return Motion(target, self.tip.copy(), err, excess, bool(ik_ok))
 
@@ -448,22 +480,46 @@ class TissueSceneEnv(gym.Env):
         return ok
 
     # ------------------------------------------------------------------ camera
-    def _tool_points(self, frames: np.ndarray | None = None) -> list[np.ndarray]:
-        """RCM, wrist and the two jaw tips (world, m) from the arm's frames (B=1 link poses)."""
-        if frames is None or self._frames_q is None or not np.array_equal(self._frames_q, self.q):
+    def _current_frames(self) -> np.ndarray | None:
+        """The kept (8, 4, 4) link poses if they belong to the current joints, else None."""
+        if self._frames is None or self._frames_q is None:
+            return None
+        return self._frames if np.array_equal(self._frames_q, self.q) else None
+
+    def _link_frames(self) -> np.ndarray:
+        """(8, 4, 4) link poses at the current joints (the kept ones when still valid)."""
+        frames = self._current_frames()
+        if frames is None:
             frames = np.asarray(self.psm.link_poses(self.q[None])[0], dtype=np.float64)
-        return tool_points(frames, self.jaw_angle)
+        return frames
+
+    def _tool_points(self, frames: np.ndarray | None = None) -> list[np.ndarray]:
+        """RCM, wrist and the two jaw tips (world, m) at the current joints."""
+        pts = tool_points_batch(self._link_frames()[None], [self.jaw_angle])
+        return [p[0] for p in pts]
 
     def _tool_mesh(self):
         """The instrument's triangle mesh (shaft and jaws) at the current joints."""
-        rcm, wrist, *jaws = self._tool_points(self._frames)
+        rcm, wrist, *jaws = self._tool_points()
         return instrument_mesh(rcm, wrist, jaws)
 
+    def _update_scene(self, positions: np.ndarray, tool_vertices: np.ndarray) -> None:
+        """Move the ray-cast tissue to `positions` and the tool to `tool_vertices` (refits)."""
+        self._scene.update("tissue", positions)
+        if "tool" in self._scene:
+            self._scene.update("tool", tool_vertices)
+        else:
+            from dissect_env.sensing import TriangleMesh
+
+            self._scene.set("tool", TriangleMesh(tool_vertices, _TOOL.faces))
+
     def _observe(self):
-        """Update the ray-cast scene (deformed tissue, tool) and the tissue's visibility."""
-        self._scene.update("tissue", self.positions)
-        rcm, wrist, *jaws = self._tool_points(self._frames)
-        self._scene.set("tool", _TOOL.mesh(rcm, wrist, jaws))
+        """Update the ray-cast scene (deformed tissue, tool) and the tissue's visibility.
+
+        The vector env does the same for all its sub-envs at once (one ray-cast launch).
+        """
+        pts = tool_points_batch(self._link_frames()[None], [self.jaw_angle])
+        self._update_scene(self.positions, _TOOL.vertices_batch(*pts)[0])
         self._visibility = self._scene.visible_nodes(self.camera, "tissue")
         return self._visibility
 

@@ -398,20 +398,40 @@ class TissueRetractionEnv(TissueSceneEnv):
         return _Pending(snapshot, command, motion, event, self._solve_request())
 
     def _finish_step(self, pending: _Pending, result: SolveResult | None):
+        converged = self._after_solve(pending, result)
+        self._observe()
+        positions = self.positions
+        strain = self._strain.max(positions)
+        distance = 0.0 if self.is_grasping else self.surface_distance()
+        return self._conclude(pending, result, converged, strain, distance)
+
+    def _after_solve(self, pending: _Pending, result: SolveResult | None) -> bool:
+        """Take (or undo) the step's solve; True when it converged (or none was needed)."""
         converged = True
         if pending.request is not None:
             converged = self._accept(result, pending.snapshot)
         self._steps += 1
-        self._observe()
+        return converged
+
+    def _conclude(
+        self,
+        pending: _Pending,
+        result: SolveResult | None,
+        converged: bool,
+        strain: float,
+        distance: float,
+    ):
+        """Exposure, reward, end and observation of a step whose visibility is up to date,
+        given the max strain near the attachments and the tip's distance to the surface (0
+        while grasping); the vector env computes those for all its sub-envs at once."""
         previous = self._exposure
         self._exposure = self._compute_exposure()
         self._best_exposure = max(self._best_exposure, self._exposure)
-        self._max_strain = self._strain.max(self.positions)
+        self._max_strain = float(strain)
         cfg = self.config
         torn = self._max_strain > cfg.damage_strain
         reached = self._exposure >= cfg.exposure_threshold and not torn
         grasping = self.is_grasping
-        distance = 0.0 if grasping else self.surface_distance()
         motion = pending.motion
         values = {
             "exposure": rewards.exposure(self._exposure),

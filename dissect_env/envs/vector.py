@@ -3,9 +3,13 @@
 `TissueRetractionVectorEnv` is a Gymnasium `VectorEnv` (what ``gym.make_vec(
 "TissueRetraction-v0", num_envs=N)`` returns): each step moves all arms with one IK call, solves
 the static equilibrium of every grasped tissue in one `BatchSolver` call (on `config.device`,
-the GPU when "cuda"), then computes each task's visibility, reward and observation exactly as
-`TissueRetractionEnv` does (the same code, so one sub-env with the same seed gives the same
-episode as the single env). Sub-envs reset on their own (autoreset "SameStep" by default, the
+the GPU when "cuda"), then senses all tasks together: one ray-cast launch for the
+visibilities of all sub-envs (`sensing.scene.BatchVisibility`, on `config.device`), one
+pass over their concatenated tets for the strains and one over their faces for the tool-tip
+distances; rewards and observations then come from `TissueRetractionEnv`'s own code. The
+batched sensing does the single env's arithmetic element by element, so one sub-env with the
+same seed gives the same episode as the single env (``batch_sensing=False`` senses one sub-env
+at a time, for comparison). Sub-envs reset on their own (autoreset "SameStep" by default, the
 final observation in ``info["final_obs"]``) or by mask: ``reset(options={"reset_mask": m})``.
 
 `SB3VecEnv` adapts any Gymnasium vector env with "SameStep" autoreset to Stable-Baselines3's
@@ -41,8 +45,10 @@ import numpy as np
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space, concatenate, create_empty_array
 
+from dissect_env.envs.base import _TOOL, tool_points_batch
 from dissect_env.envs.retraction import TissueRetractionConfig, TissueRetractionEnv
 from dissect_env.envs.tissue_pool import PooledRetractionEnv, TissuePool, check_pool
+from dissect_env.sensing.scene import BatchVisibility
 from dissect_env.sim import BatchSolver
 
 # Reset-info entries whose shape differs between tissues: kept as object arrays.
@@ -63,6 +69,8 @@ class TissueRetractionVectorEnv(VectorEnv):
         tissue_pool_seed: seed of the pool of K flaps (int >= 0, default 0).
         tissue_pool_workers: processes that mesh the pool (0, default: this one).
         render_mode: None or "rgb_array" (a tuple of frames, one per sub-env).
+        batch_sensing: compute the visibility, strain and surface distance of all sub-envs
+            together (default; the same results as one sub-env at a time, which False does).
     """
 
     def __init__(
@@ -75,6 +83,7 @@ class TissueRetractionVectorEnv(VectorEnv):
         tissue_pool_seed: int = 0,
         tissue_pool_workers: int = 0,
         render_mode: str | None = None,
+        batch_sensing: bool = True,
         **overrides,
     ):
         if not (isinstance(num_envs, int) and num_envs >= 1):
@@ -137,6 +146,11 @@ class TissueRetractionVectorEnv(VectorEnv):
         self.solver_builds = 0
         self.reset_seconds = 0.0
         self.resets = 0
+        self.sense_seconds = 0.0
+        self.batch_sensing = bool(batch_sensing)
+        self._visibility = BatchVisibility(self.config.device)
+        self._strains = _BatchStrain()
+        self._distances = _BatchSurfaceDistance()
 
     # ------------------------------------------------------------------ helpers
     def _merge(self, infos: dict, info: dict, i: int) -> dict:
@@ -241,8 +255,9 @@ class TissueRetractionVectorEnv(VectorEnv):
         idx = np.flatnonzero(stepping)
         pending = self._begin(idx, actions)
         results = self._solve_all(idx, pending)
+        finished = self._finish_all(idx, pending, results)
         for k, i in enumerate(idx):
-            obs_i, r, te, tr, info_i = self.envs[i]._finish_step(pending[k], results[k])
+            obs_i, r, te, tr, info_i = finished[k]
             rewards[i], terms[i], truncs[i] = r, te, tr
             if mode == AutoresetMode.SAME_STEP and (te or tr):
                 infos = self._merge(infos, {"final_obs": obs_i, "final_info": info_i}, i)
@@ -269,11 +284,58 @@ class TissueRetractionVectorEnv(VectorEnv):
         frames = np.asarray(psm.link_poses(q_next), dtype=np.float64)
         pending = []
         for k, e in enumerate(envs):
-            motion = e._set_joints(q_next[k], goal[k], targets[k][1], bool(ik.success[k]))
-            e._frames, e._frames_q = frames[k], e.q.copy()  # the camera step reuses them
+            ok = bool(ik.success[k])
+            motion = e._set_joints(q_next[k], goal[k], targets[k][1], ok, frames[k])
             event = e._apply_jaw(commands[k].close)
             pending.append(_Pending(snaps[k], commands[k], motion, event, e._solve_request()))
         return pending
+
+    def _finish_all(self, idx: np.ndarray, pending: list, results: list) -> list:
+        """`_finish_step` of the stepped sub-envs, with their sensing batched: one ray-cast
+        launch for all visibilities, one vectorised pass for the strains near the attachments
+        and one for the tip-to-surface distances (the same arithmetic as the single env's)."""
+        envs = [self.envs[i] for i in idx]
+        if not self.batch_sensing:
+            return [e._finish_step(p, r) for e, p, r in zip(envs, pending, results, strict=True)]
+        if not envs:
+            return []
+        start = time.perf_counter()
+        converged = [e._after_solve(p, r) for e, p, r in zip(envs, pending, results, strict=True)]
+        positions = [e.positions for e in envs]
+        self._observe_all(envs, positions)
+        strains = self._strains.max(envs, positions)
+        free = [k for k, e in enumerate(envs) if not e.is_grasping]
+        distance = np.zeros(len(envs))
+        if free:
+            distance[free] = self._distances(
+                [envs[k] for k in free],
+                [positions[k] for k in free],
+                np.stack([envs[k].tip for k in free]),
+            )
+        self.sense_seconds += time.perf_counter() - start
+        return [
+            e._conclude(p, r, c, s, d)
+            for e, p, r, c, s, d in zip(
+                envs, pending, results, converged, strains, distance, strict=True
+            )
+        ]
+
+    def _observe_all(self, envs: list, positions: list) -> None:
+        """`_observe` of `envs`: tool meshes built together, one batched visibility query."""
+        frames = [e._current_frames() for e in envs]
+        stale = [k for k, f in enumerate(frames) if f is None]
+        if stale:
+            q = np.stack([envs[k].q for k in stale])
+            fresh = np.asarray(envs[0].psm.link_poses(q), dtype=np.float64)
+            for j, k in enumerate(stale):
+                frames[k] = fresh[j]
+        pts = tool_points_batch(np.stack(frames), [e.jaw_angle for e in envs])
+        verts = _TOOL.vertices_batch(*pts)
+        for k, e in enumerate(envs):
+            e._update_scene(positions[k], verts[k])
+        vis = self._visibility([e._scene for e in envs], [e.camera for e in envs], "tissue")
+        for e, v in zip(envs, vis, strict=True):
+            e._visibility = v
 
     def _solve_all(self, idx: np.ndarray, pending: list) -> list:
         """One batched solve for all sub-envs (trivial problems for those without a grasp)."""
@@ -313,6 +375,186 @@ class TissueRetractionVectorEnv(VectorEnv):
     def close_extras(self, **kwargs) -> None:
         for e in self.envs:
             e.close()
+
+
+# Relative slack (of the strain's C, of a distance in m) on the bounds that decide which tets or
+# faces can hold the maximum or minimum: far above the float64 rounding of the bounds, far
+# below any difference that the max or min could resolve.
+_BOUND_SLACK = 1e-9
+
+
+def _same(items: list, key: list) -> bool:
+    return len(items) == len(key) and all(a is b for a, b in zip(items, key, strict=True))
+
+
+class _BatchStrain:
+    """`GreenStrain.max` of many sub-envs (their `_strain`), with the same result.
+
+    A sub-env whose displacement is its rest displacement (nothing grasped) gets the value
+    computed the first time (kept per strain set, i.e. per loaded tissue). The others are
+    evaluated over their concatenated tets, with the eigenvalue problem (most of the cost)
+    solved only for the tets that can hold their sub-env's maximum: the largest eigenvalue of
+    C = F^T F lies between the largest diagonal entry of C and the largest absolute row sum
+    (Gershgorin), so a tet whose row-sum bound is below its sub-env's largest diagonal entry
+    cannot hold the maximum. The candidates go through `GreenStrain.max_principal`'s own
+    operations, so the maximum is bit for bit the same.
+    """
+
+    def __init__(self) -> None:
+        self._key: list = []
+        self._packed: tuple | None = None
+        self._rest: dict[int, tuple] = {}
+
+    def _pack(self, strains: list, sizes: list[int]) -> tuple:
+        if _same(strains, self._key):
+            return self._packed
+        counts = np.array([len(g) for g in strains], dtype=np.int64)
+        node_base = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
+        tets = np.concatenate(
+            [g.tets + b for g, b in zip(strains, node_base, strict=True)]
+        ).reshape(-1, 4)
+        dm_inv = np.concatenate([g._dm_inv for g in strains]).reshape(-1, 3, 3)
+        owner = np.repeat(np.arange(len(strains)), counts)
+        self._packed = (counts, tets, dm_inv, owner)
+        self._key = list(strains)
+        return self._packed
+
+    def max(self, envs: list, positions: list) -> np.ndarray:
+        out = np.zeros(len(envs))
+        at_rest = [np.array_equal(e.u, e._u_rest) for e in envs]
+        todo = []
+        for k, e in enumerate(envs):
+            hit = self._rest.get(id(e._strain)) if at_rest[k] else None
+            if hit is not None and hit[0] is e._strain:
+                out[k] = hit[1]
+            else:
+                todo.append(k)
+        if todo:
+            out[todo] = self._compute([envs[k]._strain for k in todo], [positions[k] for k in todo])
+        live = {id(e._strain) for e in envs}
+        self._rest = {i: v for i, v in self._rest.items() if i in live}
+        for k in todo:
+            if at_rest[k]:
+                self._rest[id(envs[k]._strain)] = (envs[k]._strain, float(out[k]))
+        return out
+
+    def _compute(self, strains: list, positions: list) -> np.ndarray:
+        counts, tets, dm_inv, owner = self._pack(strains, [len(p) for p in positions])
+        out = np.zeros(len(strains))
+        if not tets.shape[0]:
+            return out
+        x = np.concatenate(positions).astype(np.float64)[tets]
+        ds = np.stack([x[:, 1] - x[:, 0], x[:, 2] - x[:, 0], x[:, 3] - x[:, 0]], axis=2)
+        f = ds @ dm_inv
+        # Bounds on the largest eigenvalue of each tet's C, from a faster product than the
+        # einsum below (its rounding differs; the slack covers it).
+        approx = np.matmul(f.transpose(0, 2, 1), f)
+        diag = np.diagonal(approx, axis1=1, axis2=2).max(axis=1)
+        some = counts > 0
+        starts = np.concatenate([[0], np.cumsum(counts)[:-1]])[some]
+        low = np.full(len(strains), np.inf)
+        low[some] = np.maximum.reduceat(diag, starts)
+        upper = np.abs(approx).sum(axis=2).max(axis=1)
+        bound = low[owner]
+        cand = np.flatnonzero(upper >= bound - _BOUND_SLACK * (1.0 + np.abs(bound)))
+        # GreenStrain.max_principal on the candidates, tet by tet the same operations.
+        fc = f[cand]
+        c = np.einsum("tji,tjk->tik", fc, fc)
+        s = 0.5 * (np.linalg.eigvalsh(c)[:, -1] - 1.0)
+        best = np.full(len(strains), -np.inf)
+        np.maximum.at(best, owner[cand], s)
+        out[some] = best[some]
+        return out
+
+
+class _BatchSurfaceDistance:
+    """`geometry.point_surface_distance` of one point per tissue, with the same result.
+
+    Only the faces that can be the closest are evaluated (with `point_surface_distance`'s own
+    operations, so the minimum is bit for bit the same): every point of a triangle lies within
+    its longest edge of each of its vertices, so a face whose farthest vertex is farther from
+    the point than the nearest surface vertex plus that edge cannot hold the minimum. The
+    longest edges are kept per tissue while its displacement does not change (a free tissue
+    rests).
+    """
+
+    def __init__(self) -> None:
+        self._key: list = []
+        self._packed: tuple | None = None
+        self._edges: dict[int, tuple] = {}
+
+    def _pack(self, meshes: list) -> tuple:
+        if _same(meshes, self._key):
+            return self._packed
+        counts = np.array([m.faces.shape[0] for m in meshes], dtype=np.int64)
+        sizes = np.array([m.num_nodes for m in meshes], dtype=np.int64)
+        base = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+        faces = np.concatenate([m.faces + b for m, b in zip(meshes, base, strict=True)])
+        owner = np.repeat(np.arange(len(meshes)), counts)
+        node_owner = np.repeat(np.arange(len(meshes)), sizes)
+        starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        self._packed = (faces.astype(np.int64), owner, node_owner, starts)
+        self._key = list(meshes)
+        return self._packed
+
+    def _longest_edges(self, env, x: np.ndarray) -> np.ndarray:
+        hit = self._edges.get(id(env))
+        if hit is not None and hit[0] is env.mesh and np.array_equal(hit[1], env.u):
+            return hit[2]
+        tri = x.astype(np.float64)[env.mesh.faces]
+        edges = np.stack([tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 1], tri[:, 0] - tri[:, 2]])
+        longest = np.sqrt((edges * edges).sum(axis=2)).max(axis=0)
+        self._edges[id(env)] = (env.mesh, env.u.copy(), longest)
+        return longest
+
+    def __call__(self, envs: list, positions: list, points: np.ndarray) -> np.ndarray:
+        faces, owner, node_owner, starts = self._pack([e.mesh for e in envs])
+        longest = np.concatenate(
+            [self._longest_edges(e, x) for e, x in zip(envs, positions, strict=True)]
+        )
+        x = np.concatenate(positions).astype(np.float64)
+        p_all = np.asarray(points, dtype=np.float64)
+        rel = x - p_all[node_owner]
+        near = np.sqrt((rel * rel).sum(axis=1))[faces]  # (F, 3) vertex distances
+        upper = np.minimum.reduceat(near.min(axis=1), starts)[owner]
+        low = near.max(axis=1) - longest
+        cand = np.flatnonzero(low <= upper + _BOUND_SLACK * (1.0 + upper))
+        tri = x[faces[cand]]
+        a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
+        p = p_all[owner[cand]]
+        # The closest point on each triangle, as point_surface_distance (Ericson, 5.1.5).
+        ab, ac, ap = b - a, c - a, p - a
+        d1, d2 = np.einsum("ij,ij->i", ab, ap), np.einsum("ij,ij->i", ac, ap)
+        bp = p - b
+        d3, d4 = np.einsum("ij,ij->i", ab, bp), np.einsum("ij,ij->i", ac, bp)
+        cp = p - c
+        d5, d6 = np.einsum("ij,ij->i", ab, cp), np.einsum("ij,ij->i", ac, cp)
+        va = d3 * d6 - d5 * d4
+        vb = d5 * d2 - d1 * d6
+        vc = d1 * d4 - d3 * d2
+        with np.errstate(divide="ignore", invalid="ignore"):
+            denom = va + vb + vc
+            v = np.where(denom != 0, vb / denom, 0.0)
+            w = np.where(denom != 0, vc / denom, 0.0)
+            closest = a + v[:, None] * ab + w[:, None] * ac
+            t_ab = np.where(d1 - d3 != 0, d1 / (d1 - d3), 0.0)
+            t_ac = np.where(d2 - d6 != 0, d2 / (d2 - d6), 0.0)
+            t_bc = np.where((d4 - d3) + (d5 - d6) != 0, (d4 - d3) / ((d4 - d3) + (d5 - d6)), 0.0)
+        edge_bc = (va <= 0) & (d4 - d3 >= 0) & (d5 - d6 >= 0)
+        closest = np.where(edge_bc[:, None], b + t_bc[:, None] * (c - b), closest)
+        edge_ac = (vb <= 0) & (d2 >= 0) & (d6 <= 0)
+        closest = np.where(edge_ac[:, None], a + t_ac[:, None] * ac, closest)
+        edge_ab = (vc <= 0) & (d1 >= 0) & (d3 <= 0)
+        closest = np.where(edge_ab[:, None], a + t_ab[:, None] * ab, closest)
+        closest = np.where(((d6 >= 0) & (d5 <= d6))[:, None], c, closest)
+        closest = np.where(((d3 >= 0) & (d4 <= d3))[:, None], b, closest)
+        closest = np.where(((d1 <= 0) & (d2 <= 0))[:, None], a, closest)
+        out = np.full(len(envs), np.inf)
+        np.minimum.at(out, owner[cand], np.linalg.norm(closest - p, axis=1))
+        live = {id(e) for e in envs}
+        if len(self._edges) > 2 * len(live):
+            self._edges = {i: v for i, v in self._edges.items() if i in live}
+        return out
 
 
 def _check_pool_args(pool, seed, workers) -> None:

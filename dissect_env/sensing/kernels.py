@@ -191,3 +191,79 @@ def shadow_kernel(
         shadow[v, u] = wp.uint8(1)
     else:
         shadow[v, u] = wp.uint8(0)
+
+
+@wp.kernel
+def batch_visibility_kernel(
+    scene_meshes: wp.array2d(dtype=wp.uint64),
+    scene_counts: wp.array(dtype=wp.int32),
+    tissues: wp.array(dtype=wp.uint64),
+    pair_scene: wp.array(dtype=wp.int32),
+    nodes: wp.array(dtype=wp.int32),
+    star_start: wp.array(dtype=wp.int32),
+    star_faces: wp.array(dtype=wp.int32),
+    world_to_cam: wp.array(dtype=wp.mat33),
+    origins: wp.array(dtype=wp.vec3),
+    fx: float,
+    fy: float,
+    cx: float,
+    cy: float,
+    width: float,
+    height: float,
+    min_depth: float,
+    max_depth: float,
+    max_cos: float,
+    per_face: int,
+    eps: float,
+    code: wp.array(dtype=wp.int8),
+):
+    # visibility_kernel over (scene, surface node) pairs of many scenes: pair i is node
+    # nodes[i] of the tissue mesh tissues[s] (s = pair_scene[i]), whose points and faces are
+    # read from the Warp mesh itself; star_start[i]..star_start[i + 1] index star_faces (faces
+    # of that tissue). Same arithmetic as visibility_kernel, so the same codes.
+    i = wp.tid()
+    s = pair_scene[i]
+    tm = wp.mesh_get(tissues[s])
+    points = tm.points
+    faces = tm.indices
+    origin = origins[s]
+    x = points[nodes[i]]
+    rel = x - origin
+    pc = world_to_cam[s] * rel
+    z = pc[2]
+    if z < min_depth or z > max_depth:
+        code[i] = wp.int8(OUTSIDE_VIEW)
+        return
+    u = fx * pc[0] / z + cx
+    v = fy * pc[1] / z + cy
+    if u < -0.5 or u >= width - 0.5 or v < -0.5 or v >= height - 0.5:
+        code[i] = wp.int8(OUTSIDE_VIEW)
+        return
+    dist = wp.length(rel)
+    d = rel / dist
+    n = wp.vec3(0.0, 0.0, 0.0)
+    best = wp.float32(2.0)
+    for k in range(star_start[i], star_start[i + 1]):
+        f = star_faces[k]
+        p0 = points[faces[3 * f]]
+        nf = wp.cross(points[faces[3 * f + 1]] - p0, points[faces[3 * f + 2]] - p0)
+        n += nf
+        nf_len = wp.length(nf)
+        if nf_len > 0.0:
+            best = wp.min(best, wp.dot(nf, d) / nf_len)
+    if per_face == 0:
+        n_len = wp.length(n)
+        best = wp.float32(2.0)
+        if n_len > 0.0:
+            best = wp.dot(n, d) / n_len
+    if best >= max_cos:
+        code[i] = wp.int8(BACK_FACING)
+        return
+    limit = dist - eps
+    if limit > 0.0:
+        for k in range(scene_counts[s]):
+            q = wp.mesh_query_ray(scene_meshes[s, k], origin, d, limit)
+            if q.result:
+                code[i] = wp.int8(OCCLUDED)
+                return
+    code[i] = wp.int8(VISIBLE)

@@ -198,6 +198,7 @@ class _Object:
             start = np.zeros(surf.size + 1, dtype=np.int32)
             start[1:] = np.cumsum(np.bincount(owner, minlength=surf.size))
             star = (order // 3).astype(np.int32)
+            self.host = (surf.astype(np.int32), start, star)  # for `BatchVisibility`
             self.surface = wp.array(surf, dtype=wp.int32, device=device)
             self.star_start = wp.array(start, dtype=wp.int32, device=device)
             self.star_faces = wp.array(star, dtype=wp.int32, device=device)
@@ -431,6 +432,154 @@ class Scene:
         visible = code == CODE_VISIBLE
         frac = float(np.count_nonzero(surf_code == CODE_VISIBLE)) / surf_code.size
         return Visibility(visible=visible, code=code, fraction=frac)
+
+
+class BatchVisibility:
+    """`Scene.visible_nodes` for one tissue in each of many scenes, in one kernel launch.
+
+    The scenes live on this device; each names its tissue `name` and its own camera (poses
+    may differ, intrinsics must be the same). Pair (scene, surface node) runs the arithmetic of
+    `Scene.visible_nodes`, so the result equals one `visible_nodes` call per scene. The packed
+    connectivity of the tissues is kept and rebuilt only when some scene holds a new tissue;
+    the mesh ids and camera poses are gathered on each call (cheap).
+    """
+
+    def __init__(self, device: str = "cpu") -> None:
+        self.device = check_device(device)
+        self._tissues: list = []
+        self._packed: tuple | None = None
+        self._ids_key: tuple | None = None
+        self._ids: tuple | None = None
+        self._cam_key: tuple | None = None
+        self._cams: tuple | None = None
+
+    def _pack(self, tissues: list[_Object]) -> tuple:
+        if len(tissues) == len(self._tissues) and all(
+            a is b for a, b in zip(tissues, self._tissues, strict=True)
+        ):
+            return self._packed
+        sizes = np.array([t.host[0].size for t in tissues], dtype=np.int64)
+        offsets = np.concatenate([[0], np.cumsum(sizes)])
+        scene = np.repeat(np.arange(len(tissues), dtype=np.int32), sizes)
+        nodes = np.concatenate([t.host[0] for t in tissues])
+        stars = [t.host[2] for t in tissues]
+        star_base = np.concatenate([[0], np.cumsum([s.size for s in stars])[:-1]])
+        start = np.concatenate(
+            [t.host[1][:-1] + b for t, b in zip(tissues, star_base, strict=True)]
+            + [np.array([star_base[-1] + stars[-1].size])]
+        ).astype(np.int32)
+        dev = self.device
+        self._packed = (
+            offsets,
+            wp.array(scene, dtype=wp.int32, device=dev),
+            wp.array(nodes, dtype=wp.int32, device=dev),
+            wp.array(start, dtype=wp.int32, device=dev),
+            wp.array(np.concatenate(stars).astype(np.int32), dtype=wp.int32, device=dev),
+            wp.empty(int(offsets[-1]), dtype=wp.int8, device=dev),
+        )
+        self._tissues = list(tissues)
+        return self._packed
+
+    def _mesh_ids(self, scenes: list[Scene]) -> tuple:
+        key = tuple(tuple(o.mesh.id for o in s._objects.values()) for s in scenes)
+        if key != self._ids_key:
+            width = max(len(k) for k in key)
+            ids = np.zeros((len(key), width), dtype=np.uint64)
+            for i, k in enumerate(key):
+                ids[i, : len(k)] = k
+            counts = np.array([len(k) for k in key], dtype=np.int32)
+            dev = self.device
+            self._ids = (
+                wp.array(ids, dtype=wp.uint64, device=dev),
+                wp.array(counts, dtype=wp.int32, device=dev),
+            )
+            self._ids_key = key
+        return self._ids
+
+    def _cameras(self, cameras: list[Camera]) -> tuple:
+        key = tuple((c.pose.tobytes(), c.position.tobytes()) for c in cameras)
+        if key != self._cam_key:
+            rot = np.stack([np.asarray(c.pose[:3, :3].T, dtype=np.float32) for c in cameras])
+            pos = np.stack([np.asarray(c.position, dtype=np.float32) for c in cameras])
+            dev = self.device
+            self._cams = (
+                wp.array(rot, dtype=wp.mat33, device=dev),
+                wp.array(pos, dtype=wp.vec3, device=dev),
+            )
+            self._cam_key = key
+        return self._cams
+
+    def __call__(
+        self,
+        scenes: Sequence[Scene],
+        cameras: Sequence[Camera],
+        name: str,
+        max_cos: float = FACING_COS,
+        eps: float = OCCLUSION_EPS,
+        facing: str = "face",
+    ) -> list[Visibility]:
+        """One `Visibility` of tissue `name` per scene, seen by the camera of the same index."""
+        scenes, cameras = list(scenes), [_check_camera(c) for c in cameras]
+        if not scenes or len(cameras) != len(scenes):
+            raise ValueError(f"cameras: expected one per scene ({len(scenes)}), got {len(cameras)}")
+        if any(not isinstance(s, Scene) or s.device != self.device for s in scenes):
+            raise ValueError(f"scenes: expected Scene objects on device {self.device!r}")
+        k = cameras[0].intrinsics
+        if any(c.intrinsics != k for c in cameras):
+            raise ValueError("cameras: expected the same intrinsics for all scenes")
+        tissues = [s._get(name) for s in scenes]
+        if any(t.tet is None for t in tissues):
+            raise ValueError(f"name: {name!r} is a TriangleMesh; visibility needs a TetMesh")
+        max_cos = _check_real(max_cos, "max_cos", -1.0, 2.0)
+        eps = _check_real(eps, "eps", 0.0, 1.0)
+        if facing not in FACING_MODES:
+            raise ValueError(f"facing: expected one of {FACING_MODES}, got {facing!r}")
+        offsets, pair_scene, nodes, start, stars, code = self._pack(tissues)
+        ids, counts = self._mesh_ids(scenes)
+        rot, pos = self._cameras(cameras)
+        tissue_ids = wp.array(
+            np.array([t.mesh.id for t in tissues], dtype=np.uint64),
+            dtype=wp.uint64,
+            device=self.device,
+        )
+        if code.shape[0]:
+            wp.launch(
+                kernels.batch_visibility_kernel,
+                dim=code.shape[0],
+                inputs=[
+                    ids,
+                    counts,
+                    tissue_ids,
+                    pair_scene,
+                    nodes,
+                    start,
+                    stars,
+                    rot,
+                    pos,
+                    float(k.fx),
+                    float(k.fy),
+                    float(k.cx),
+                    float(k.cy),
+                    float(k.width),
+                    float(k.height),
+                    float(k.min_depth),
+                    float(k.max_depth),
+                    max_cos,
+                    int(facing == "face"),
+                    eps,
+                ],
+                outputs=[code],
+                device=self.device,
+            )
+        codes = code.numpy()
+        out = []
+        for i, t in enumerate(tissues):
+            surf_code = codes[offsets[i] : offsets[i + 1]]
+            full = np.full(t.tet.num_nodes, CODE_NOT_SURFACE, dtype=np.int8)
+            full[t.tet.surface_nodes] = surf_code
+            frac = float(np.count_nonzero(surf_code == CODE_VISIBLE)) / surf_code.size
+            out.append(Visibility(visible=full == CODE_VISIBLE, code=full, fraction=frac))
+        return out
 
 
 def _shadow_eps(max_depth: float) -> float:
