@@ -88,13 +88,11 @@ def farthest_point_sampling(points: np.ndarray, count: int, start: int = 0) -> n
     return chosen
 
 
-def point_surface_distance(mesh: TetMesh, positions: np.ndarray, point: np.ndarray) -> float:
-    """Distance (m) from `point` (3,) to the boundary triangles of `mesh` at `positions`."""
-    x = np.asarray(positions, dtype=np.float64)
-    tri = x[mesh.faces]
-    a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
-    p = np.asarray(point, dtype=np.float64)
-    # Closest point on each triangle (Ericson, Real-Time Collision Detection, 5.1.5), by region.
+def closest_points_on_triangles(a: np.ndarray, b: np.ndarray, c: np.ndarray, p: np.ndarray):
+    """(T, 3) closest point to p[t] on triangle (a[t], b[t], c[t]); float64 (T, 3) arrays.
+
+    Ericson, Real-Time Collision Detection, 5.1.5: by the Voronoi region of p.
+    """
     ab, ac, ap = b - a, c - a, p - a
     d1, d2 = np.einsum("ij,ij->i", ab, ap), np.einsum("ij,ij->i", ac, ap)
     bp = p - b
@@ -120,7 +118,14 @@ def point_surface_distance(mesh: TetMesh, positions: np.ndarray, point: np.ndarr
     closest = np.where(edge_ab[:, None], a + t_ab[:, None] * ab, closest)
     closest = np.where(((d6 >= 0) & (d5 <= d6))[:, None], c, closest)
     closest = np.where(((d3 >= 0) & (d4 <= d3))[:, None], b, closest)
-    closest = np.where(((d1 <= 0) & (d2 <= 0))[:, None], a, closest)
+    return np.where(((d1 <= 0) & (d2 <= 0))[:, None], a, closest)
+
+
+def point_surface_distance(mesh: TetMesh, positions: np.ndarray, point: np.ndarray) -> float:
+    """Distance (m) from `point` (3,) to the boundary triangles of `mesh` at `positions`."""
+    tri = np.asarray(positions, dtype=np.float64)[mesh.faces]
+    p = np.broadcast_to(np.asarray(point, dtype=np.float64), tri[:, 0].shape)
+    closest = closest_points_on_triangles(tri[:, 0], tri[:, 1], tri[:, 2], p)
     return float(np.linalg.norm(closest - p, axis=1).min())
 
 

@@ -46,6 +46,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space, concatenate, create_empty_array
 
 from dissect_env.envs.base import _TOOL, tool_points_batch
+from dissect_env.envs.geometry import closest_points_on_triangles
 from dissect_env.envs.retraction import TissueRetractionConfig, TissueRetractionEnv
 from dissect_env.envs.tissue_pool import PooledRetractionEnv, TissuePool, check_pool
 from dissect_env.sensing.scene import BatchVisibility
@@ -520,35 +521,8 @@ class _BatchSurfaceDistance:
         low = near.max(axis=1) - longest
         cand = np.flatnonzero(low <= upper + _BOUND_SLACK * (1.0 + upper))
         tri = x[faces[cand]]
-        a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
         p = p_all[owner[cand]]
-        # The closest point on each triangle, as point_surface_distance (Ericson, 5.1.5).
-        ab, ac, ap = b - a, c - a, p - a
-        d1, d2 = np.einsum("ij,ij->i", ab, ap), np.einsum("ij,ij->i", ac, ap)
-        bp = p - b
-        d3, d4 = np.einsum("ij,ij->i", ab, bp), np.einsum("ij,ij->i", ac, bp)
-        cp = p - c
-        d5, d6 = np.einsum("ij,ij->i", ab, cp), np.einsum("ij,ij->i", ac, cp)
-        va = d3 * d6 - d5 * d4
-        vb = d5 * d2 - d1 * d6
-        vc = d1 * d4 - d3 * d2
-        with np.errstate(divide="ignore", invalid="ignore"):
-            denom = va + vb + vc
-            v = np.where(denom != 0, vb / denom, 0.0)
-            w = np.where(denom != 0, vc / denom, 0.0)
-            closest = a + v[:, None] * ab + w[:, None] * ac
-            t_ab = np.where(d1 - d3 != 0, d1 / (d1 - d3), 0.0)
-            t_ac = np.where(d2 - d6 != 0, d2 / (d2 - d6), 0.0)
-            t_bc = np.where((d4 - d3) + (d5 - d6) != 0, (d4 - d3) / ((d4 - d3) + (d5 - d6)), 0.0)
-        edge_bc = (va <= 0) & (d4 - d3 >= 0) & (d5 - d6 >= 0)
-        closest = np.where(edge_bc[:, None], b + t_bc[:, None] * (c - b), closest)
-        edge_ac = (vb <= 0) & (d2 >= 0) & (d6 <= 0)
-        closest = np.where(edge_ac[:, None], a + t_ac[:, None] * ac, closest)
-        edge_ab = (vc <= 0) & (d1 >= 0) & (d3 <= 0)
-        closest = np.where(edge_ab[:, None], a + t_ab[:, None] * ab, closest)
-        closest = np.where(((d6 >= 0) & (d5 <= d6))[:, None], c, closest)
-        closest = np.where(((d3 >= 0) & (d4 <= d3))[:, None], b, closest)
-        closest = np.where(((d1 <= 0) & (d2 <= 0))[:, None], a, closest)
+        closest = closest_points_on_triangles(tri[:, 0], tri[:, 1], tri[:, 2], p)
         out = np.full(len(envs), np.inf)
         np.minimum.at(out, owner[cand], np.linalg.norm(closest - p, axis=1))
         live = {id(e) for e in envs}

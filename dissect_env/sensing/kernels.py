@@ -78,6 +78,62 @@ def render_kernel(
     bary[v, u, 1] = bv
 
 
+@wp.func
+def _view_and_facing(
+    points: wp.array(dtype=wp.vec3),
+    faces: wp.array(dtype=wp.int32),
+    x: wp.vec3,
+    star_lo: int,
+    star_hi: int,
+    star_faces: wp.array(dtype=wp.int32),
+    world_to_cam: wp.mat33,
+    origin: wp.vec3,
+    fx: float,
+    fy: float,
+    cx: float,
+    cy: float,
+    width: float,
+    height: float,
+    min_depth: float,
+    max_depth: float,
+    max_cos: float,
+    per_face: int,
+):
+    """OUTSIDE_VIEW, BACK_FACING, or VISIBLE when the node at `x` still needs the occlusion
+    test; the faces star_faces[star_lo:star_hi] around it are read at `points`."""
+    rel = x - origin
+    pc = world_to_cam * rel
+    z = pc[2]
+    if z < min_depth or z > max_depth:
+        return OUTSIDE_VIEW
+    u = fx * pc[0] / z + cx
+    v = fy * pc[1] / z + cy
+    # Nearest pixel centre inside the image, as robots.camera.Camera.in_view.
+    if u < -0.5 or u >= width - 0.5 or v < -0.5 or v >= height - 0.5:
+        return OUTSIDE_VIEW
+    # Facing test on the faces around the node at the current positions: either some face
+    # faces the camera (per_face), or the area-weighted vertex normal does.
+    d = rel / wp.length(rel)
+    n = wp.vec3(0.0, 0.0, 0.0)
+    best = wp.float32(2.0)
+    for s in range(star_lo, star_hi):
+        f = star_faces[s]
+        p0 = points[faces[3 * f]]
+        nf = wp.cross(points[faces[3 * f + 1]] - p0, points[faces[3 * f + 2]] - p0)
+        n += nf
+        nf_len = wp.length(nf)
+        if nf_len > 0.0:
+            best = wp.min(best, wp.dot(nf, d) / nf_len)
+    if per_face == 0:
+        n_len = wp.length(n)
+        best = wp.float32(2.0)
+        if n_len > 0.0:
+            best = wp.dot(n, d) / n_len
+    if best >= max_cos:
+        return BACK_FACING
+    return VISIBLE
+
+
 @wp.kernel
 def visibility_kernel(
     meshes: wp.array(dtype=wp.uint64),
@@ -103,44 +159,19 @@ def visibility_kernel(
 ):
     i = wp.tid()
     x = points[nodes[i]]
+    c = _view_and_facing(
+        points, faces, x, star_start[i], star_start[i + 1], star_faces, world_to_cam, origin,
+        fx, fy, cx, cy, width, height, min_depth, max_depth, max_cos, per_face,
+    )  # fmt: skip
+    if c != VISIBLE:
+        code[i] = wp.int8(c)
+        return
     rel = x - origin
-    pc = world_to_cam * rel
-    z = pc[2]
-    if z < min_depth or z > max_depth:
-        code[i] = wp.int8(OUTSIDE_VIEW)
-        return
-    u = fx * pc[0] / z + cx
-    v = fy * pc[1] / z + cy
-    # Nearest pixel centre inside the image, as robots.camera.Camera.in_view.
-    if u < -0.5 or u >= width - 0.5 or v < -0.5 or v >= height - 0.5:
-        code[i] = wp.int8(OUTSIDE_VIEW)
-        return
-    # Facing test on the faces around the node at the current positions: either some face
-    # faces the camera (per_face), or the area-weighted vertex normal does.
     dist = wp.length(rel)
-    d = rel / dist
-    n = wp.vec3(0.0, 0.0, 0.0)
-    best = wp.float32(2.0)
-    for s in range(star_start[i], star_start[i + 1]):
-        f = star_faces[s]
-        p0 = points[faces[3 * f]]
-        nf = wp.cross(points[faces[3 * f + 1]] - p0, points[faces[3 * f + 2]] - p0)
-        n += nf
-        nf_len = wp.length(nf)
-        if nf_len > 0.0:
-            best = wp.min(best, wp.dot(nf, d) / nf_len)
-    if per_face == 0:
-        n_len = wp.length(n)
-        best = wp.float32(2.0)
-        if n_len > 0.0:
-            best = wp.dot(n, d) / n_len
-    if best >= max_cos:
-        code[i] = wp.int8(BACK_FACING)
-        return
     limit = dist - eps
     if limit > 0.0:
         for k in range(meshes.shape[0]):
-            q = wp.mesh_query_ray(meshes[k], origin, d, limit)
+            q = wp.mesh_query_ray(meshes[k], origin, rel / dist, limit)
             if q.result:
                 code[i] = wp.int8(OCCLUDED)
                 return
@@ -220,7 +251,7 @@ def batch_visibility_kernel(
     # visibility_kernel over (scene, surface node) pairs of many scenes: pair i is node
     # nodes[i] of the tissue mesh tissues[s] (s = pair_scene[i]), whose points and faces are
     # read from the Warp mesh itself; star_start[i]..star_start[i + 1] index star_faces (faces
-    # of that tissue). Same arithmetic as visibility_kernel, so the same codes.
+    # of that tissue). The same tests as visibility_kernel (`_view_and_facing`), so the same codes.
     i = wp.tid()
     s = pair_scene[i]
     tm = wp.mesh_get(tissues[s])
@@ -228,41 +259,19 @@ def batch_visibility_kernel(
     faces = tm.indices
     origin = origins[s]
     x = points[nodes[i]]
+    c = _view_and_facing(
+        points, faces, x, star_start[i], star_start[i + 1], star_faces, world_to_cam[s], origin,
+        fx, fy, cx, cy, width, height, min_depth, max_depth, max_cos, per_face,
+    )  # fmt: skip
+    if c != VISIBLE:
+        code[i] = wp.int8(c)
+        return
     rel = x - origin
-    pc = world_to_cam[s] * rel
-    z = pc[2]
-    if z < min_depth or z > max_depth:
-        code[i] = wp.int8(OUTSIDE_VIEW)
-        return
-    u = fx * pc[0] / z + cx
-    v = fy * pc[1] / z + cy
-    if u < -0.5 or u >= width - 0.5 or v < -0.5 or v >= height - 0.5:
-        code[i] = wp.int8(OUTSIDE_VIEW)
-        return
     dist = wp.length(rel)
-    d = rel / dist
-    n = wp.vec3(0.0, 0.0, 0.0)
-    best = wp.float32(2.0)
-    for k in range(star_start[i], star_start[i + 1]):
-        f = star_faces[k]
-        p0 = points[faces[3 * f]]
-        nf = wp.cross(points[faces[3 * f + 1]] - p0, points[faces[3 * f + 2]] - p0)
-        n += nf
-        nf_len = wp.length(nf)
-        if nf_len > 0.0:
-            best = wp.min(best, wp.dot(nf, d) / nf_len)
-    if per_face == 0:
-        n_len = wp.length(n)
-        best = wp.float32(2.0)
-        if n_len > 0.0:
-            best = wp.dot(n, d) / n_len
-    if best >= max_cos:
-        code[i] = wp.int8(BACK_FACING)
-        return
     limit = dist - eps
     if limit > 0.0:
         for k in range(scene_counts[s]):
-            q = wp.mesh_query_ray(scene_meshes[s, k], origin, d, limit)
+            q = wp.mesh_query_ray(scene_meshes[s, k], origin, rel / dist, limit)
             if q.result:
                 code[i] = wp.int8(OCCLUDED)
                 return

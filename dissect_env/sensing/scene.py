@@ -52,6 +52,12 @@ def check_device(device) -> str:
     return device
 
 
+def _view_args(k, max_cos: float, facing: str, eps: float) -> list:
+    """The intrinsics and test settings the visibility kernels take, in their order."""
+    view = (k.fx, k.fy, k.cx, k.cy, k.width, k.height, k.min_depth, k.max_depth)
+    return [*(float(v) for v in view), max_cos, int(facing == "face"), eps]
+
+
 def _check_camera(camera) -> Camera:
     if not isinstance(camera, Camera):
         raise ValueError(f"camera: expected a robots.camera.Camera, got {type(camera).__name__}")
@@ -411,17 +417,7 @@ class Scene:
                 obj.indices,
                 _mat33(camera.pose[:3, :3].T),
                 _vec3(camera.position),
-                float(k.fx),
-                float(k.fy),
-                float(k.cx),
-                float(k.cy),
-                float(k.width),
-                float(k.height),
-                float(k.min_depth),
-                float(k.max_depth),
-                max_cos,
-                int(facing == "face"),
-                eps,
+                *_view_args(k, max_cos, facing, eps),
             ],
             outputs=[obj.code],
             device=self.device,
@@ -556,17 +552,7 @@ class BatchVisibility:
                     stars,
                     rot,
                     pos,
-                    float(k.fx),
-                    float(k.fy),
-                    float(k.cx),
-                    float(k.cy),
-                    float(k.width),
-                    float(k.height),
-                    float(k.min_depth),
-                    float(k.max_depth),
-                    max_cos,
-                    int(facing == "face"),
-                    eps,
+                    *_view_args(k, max_cos, facing, eps),
                 ],
                 outputs=[code],
                 device=self.device,
