@@ -86,6 +86,8 @@ class TrainConfig:
     div_factor: float = 25.0
     final_div_factor: float = 1e4
     dice_smooth: float = 1.0
+    output_prior: float = 1e-3
+    """Initial attachment probability of every voxel (the head's bias is its log-odds)."""
     threshold: float = 0.5
     amp: str = "auto"
     channels_last: bool = True
@@ -108,6 +110,7 @@ class TrainConfig:
             "div_factor": self.div_factor > 0,
             "final_div_factor": self.final_div_factor > 0,
             "dice_smooth": self.dice_smooth > 0,
+            "output_prior": 0 < self.output_prior < 1,
             "threshold": 0 < self.threshold < 1,
             "num_workers": self.num_workers >= 0,
         }
@@ -141,6 +144,7 @@ HELP = {
     "div_factor": "initial learning rate = lr / div_factor",
     "final_div_factor": "final learning rate = initial learning rate / final_div_factor",
     "dice_smooth": "soft Dice smoothing term (voxels)",
+    "output_prior": "initial probability of every voxel (head bias = its log-odds; ~ label share)",
     "threshold": "probability above which a cell counts as attached in the metrics",
     "amp": "mixed precision on CUDA: auto (bf16 if supported, else fp16 + GradScaler), bf16, "
     "fp16 or off; always off on CPU",
@@ -246,7 +250,13 @@ class Trainer:
     # ---- hooks -------------------------------------------------------------------------------
 
     def build_model(self) -> UNet:
-        return UNet(self.config.model)
+        # Attached cells are about 0.1 % of the grid: starting every voxel at probability 0.5
+        # spends the first epochs on BCE pushing all of them down before Dice can act.
+        model = UNet(self.config.model)
+        p = self.config.output_prior
+        with torch.no_grad():
+            model.head.bias.fill_(math.log(p / (1.0 - p)))
+        return model
 
     def build_loss(self) -> DiceBCELoss:
         return DiceBCELoss(smooth=self.config.dice_smooth)

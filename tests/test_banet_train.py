@@ -57,6 +57,15 @@ def test_training_reduces_the_loss(tmp_path):
     assert all(math.isfinite(v) for r in history for v in r.values())
 
 
+def test_head_starts_at_the_output_prior(tmp_path):
+    data = SyntheticBlobs(4, 16, seed=0)
+    trainer = Trainer(_config(output_prior=0.01), data, data, tmp_path, progress=False)
+    assert trainer.model.head.bias.item() == pytest.approx(math.log(0.01 / 0.99))
+    with torch.no_grad():
+        p = torch.sigmoid(trainer.model.eval()(data[0]["input"][None].float()))
+    assert 0.001 < float(p.median()) < 0.1
+
+
 def test_resume_equals_uninterrupted_run(tmp_path):
     train, val = SyntheticBlobs(16, 16, seed=0), SyntheticBlobs(8, 16, seed=1)
     cfg = _config(epochs=3)
@@ -139,6 +148,8 @@ def test_bad_datasets_and_configs(tmp_path):
         TrainConfig(amp="bf16")
     with pytest.raises(ValueError, match="epochs"):
         TrainConfig(epochs=0)
+    with pytest.raises(ValueError, match="output_prior"):
+        TrainConfig(output_prior=1.0)
     cfg = _config()
     assert TrainConfig.from_dict(cfg.to_dict()) == cfg
 
