@@ -18,7 +18,7 @@ T0=$(date +%s)
 step() { if [ $(( $(date +%s) - T0 )) -lt ${STEP_LIMIT:-520} ]; then timeout "$@"; else echo "skipped (no time left): $*"; fi; }
 if [ "${BENCH:-all}" = env ]; then
   log "vector env on CUDA"
-  step 400 python3 examples/bench_env.py --vector --num-envs 256 --device cuda --steps 20 2>&1 | grep -v "^Module" | tail -14 | tee "$OUT/bench_env_cuda.txt"
+  step 400 python3 examples/bench_env.py --vector --num-envs 256 --device cuda --steps 20 --tissue-pool 256 --pool-workers 8 2>&1 | grep -v "^Module" | tail -14 | tee "$OUT/bench_env_cuda.txt"
   source "$(dirname "$0")/collect.sh"
   exit 0
 fi
@@ -31,7 +31,7 @@ step 60 python3 examples/bench_banet.py --device cuda --configs w8x2 --paths eag
 log "prediction end to end on CUDA"
 step 40 python3 -m banet.cli bench --random-weights --device cuda --repeats 50 2>&1 | tail -6 | tee -a "$OUT/bench_banet_cuda.txt"
 log "vector env on CUDA"
-step 240 python3 examples/bench_env.py --vector --num-envs 256 --device cuda --steps 20 2>&1 | grep -v "^Module" | tail -14 | tee -a "$OUT/bench_misc_cuda.txt"
+step 240 python3 examples/bench_env.py --vector --num-envs 256 --device cuda --steps 20 --tissue-pool 256 --pool-workers 8 2>&1 | grep -v "^Module" | tail -14 | tee -a "$OUT/bench_misc_cuda.txt"
 log "BA-Net training throughput"
 step 40 python3 examples/bench_banet.py --device cuda --mode train --batch 32 --configs w8x2 --paths bf16 fp32 --repeats 5 --warmup 2 2>&1 | tee -a "$OUT/bench_banet_cuda.txt"
 log "sensing, IK and voxelization on CUDA"

@@ -14,7 +14,7 @@ state "test set"
 python3 -m banet.cli generate --num-samples ${NUM_TEST:-380} --out $DATA/test --seed 2 \
   --workers ${GEN_WORKERS:-13} --no-progress > $P/generate_test.txt 2>&1 || { state "failed: test set"; exit 1; }
 cp $DATA/train/manifest.json $P/train_manifest.json; cp $DATA/test/manifest.json $P/test_manifest.json
-EPOCHS=$(python3 examples/gpu/plan_epochs.py --device $DEV --repeats ${PLAN_REPEATS:-12} --train $DATA/train --deadline $PIPE_DEADLINE 2>> $P/state)
+EPOCHS=$(python3 examples/gpu/plan_epochs.py --device $DEV --repeats ${PLAN_REPEATS:-12} ${PLAN_ARGS:-} --train $DATA/train --deadline $PIPE_DEADLINE 2>> $P/state)
 MINUTES=$(python3 -c "import time; print(round(max(1.0, ($PIPE_DEADLINE - time.time()) / 60), 2))")
 state "train: $EPOCHS epochs, at most $MINUTES minutes"
 python3 -m banet.cli train --data $DATA/train --out $RUN --device $DEV --preload --num-workers 8 \

@@ -55,6 +55,7 @@ def main() -> int:
     p.add_argument("--batch", type=int, default=32)
     p.add_argument("--device", default="cuda", choices=("cpu", "cuda"))
     p.add_argument("--repeats", type=int, default=12, help="timed steps")
+    p.add_argument("--warmup", type=int, default=4, help="untimed steps first")
     p.add_argument("--startup", type=float, default=90.0, help="seconds for preload and start")
     p.add_argument("--safety", type=float, default=0.85, help="share of the time to plan for")
     p.add_argument("--min-epochs", type=int, default=5)
@@ -62,7 +63,7 @@ def main() -> int:
     args = p.parse_args()
     n = len(open_dataset(args.train))
     n_train, n_val = (len(split_positions(n, s)) for s in ("train", "val"))
-    step = step_seconds(args.batch, args.device, args.repeats)
+    step = step_seconds(args.batch, args.device, args.repeats, args.warmup)
     epoch = (math.ceil(n_train / args.batch) + math.ceil(n_val / args.batch) / 3) * step + 1.0
     budget = args.deadline - time.time() - args.startup
     epochs = max(args.min_epochs, min(args.max_epochs, int(args.safety * budget / epoch)))
