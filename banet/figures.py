@@ -30,7 +30,7 @@ def draw_fig4(
     import matplotlib.pyplot as plt
 
     from banet.voxelize import voxelize
-    from dissect_env.viz import draw_surface
+    from dissect_env.viz import draw_surface, save_figure
 
     ds = open_dataset(test_dir)
     fig = plt.figure(figsize=(4.2 * len(indices), 11))
@@ -87,8 +87,4 @@ def draw_fig4(
             f"truth (pink), predicted BCs (orange, AVE {ave:.1f} mm), GT BCs (green)", fontsize=8
         )
     fig.tight_layout()
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=90)
-    plt.close(fig)
-    return out
+    return save_figure(fig, out, dpi=90)

@@ -62,7 +62,7 @@ def draw_samples(
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from dissect_env.viz import draw_surface
+    from dissect_env.viz import draw_surface, save_figure
 
     grid = GridSpec() if grid is None else grid
     ds = open_dataset(path)
@@ -117,8 +117,4 @@ def draw_samples(
         ax.imshow(disp.T * 1e3, origin="lower", cmap="magma", extent=extent)
         ax.set_title("|displacement| channels [mm], same slice", fontsize=8)
     fig.tight_layout()
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=90)
-    plt.close(fig)
-    return out
+    return save_figure(fig, out, dpi=90)

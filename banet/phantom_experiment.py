@@ -86,7 +86,6 @@ the tables and figures from all; ``--fresh`` reuses none.
 from __future__ import annotations
 
 import dataclasses
-import io
 import json
 import math
 import multiprocessing as mp
@@ -1446,12 +1445,6 @@ def csv_text(result: ExperimentResult) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _render_png(fig) -> bytes:
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=80)
-    return buf.getvalue()
-
-
 def draw_figures(result: ExperimentResult, count: int = 3) -> tuple[bytes | None, bytes | None]:
     """PNG bytes in the style of Fig. 5 (per-case predictions) and Fig. 6 (intersection of
     the grasp points' predictions), for up to `count` groups; None where nothing to draw."""
@@ -1460,7 +1453,7 @@ def draw_figures(result: ExperimentResult, count: int = 3) -> tuple[bytes | None
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from dissect_env.viz import draw_surface
+    from dissect_env.viz import draw_surface, png_bytes
 
     first = result.modes[0]
     figures = [f for g in result.groups for f in g.figures if f.get("mode") == first]
@@ -1532,7 +1525,7 @@ def draw_figures(result: ExperimentResult, count: int = 3) -> tuple[bytes | None
                 ax.scatter(*pts.T, s=1, color=(0.85, 0.1, 0.1))
             ax.set_title("cloud (red), twin with predicted (orange) / true (green) BCs", fontsize=8)
         fig.tight_layout()
-        out.append(_render_png(fig))
+        out.append(png_bytes(fig, dpi=80))
         plt.close(fig)
     return out[0], out[1]
 

@@ -56,7 +56,7 @@ def _demo(args: argparse.Namespace) -> int:
 
     from dissect_env.sim import Material, StaticSolver, displacement_grasp, select_grasp_nodes
     from dissect_env.tissue import generate_tissue, mesh_quality, sample_region
-    from dissect_env.viz import draw_surface, figure
+    from dissect_env.viz import draw_surface, figure, save_figure
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -96,7 +96,7 @@ def _demo(args: argparse.Namespace) -> int:
     draw_surface(axes[1], mesh, mesh.nodes + res.displacement, highlight=attached, wireframe=True)
     axes[1].set_title(f"{args.lift * 1e3:.0f} mm lift ({args.model})", fontsize=9)
     fig.tight_layout()
-    fig.savefig(out / "demo.png", dpi=110)
+    save_figure(fig, out / "demo.png", dpi=110)
     mesh.export_vtk(
         out / "demo.vtk",
         {"displacement": res.displacement, "attached": attached.astype(np.float32)},

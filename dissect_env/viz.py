@@ -2,8 +2,13 @@
 
 from __future__ import annotations
 
+import io
+import os
+from pathlib import Path
+
 import numpy as np
 
+from dissect_env.fileio import atomic_write_bytes
 from dissect_env.tissue.mesh import TetMesh
 
 
@@ -17,6 +22,24 @@ def figure(rows: int, cols: int, size: float = 3.2):
     fig = plt.figure(figsize=(cols * size, rows * size))
     axes = [fig.add_subplot(rows, cols, k + 1, projection="3d") for k in range(rows * cols)]
     return fig, axes
+
+
+def png_bytes(fig, dpi: int = 100) -> bytes:
+    """The figure rendered as PNG bytes (to write atomically, or to embed)."""
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=dpi)
+    return buf.getvalue()
+
+
+def save_figure(fig, path: str | os.PathLike, dpi: int = 100) -> Path:
+    """Write `fig` as a PNG at `path` atomically (folders created), close it; the path."""
+    import matplotlib.pyplot as plt
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(path, png_bytes(fig, dpi))
+    plt.close(fig)
+    return path
 
 
 def draw_surface(

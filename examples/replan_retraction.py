@@ -46,6 +46,8 @@ def _figure(record, mesh, path: Path, title: str) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from dissect_env.viz import save_figure
+
     real, twin, visible = record
     fig = plt.figure(figsize=(10, 4.5))
     x = mesh.nodes.astype(np.float64)
@@ -72,9 +74,7 @@ def _figure(record, mesh, path: Path, title: str) -> None:
         ax.view_init(elev=30, azim=-60)
     fig.suptitle(title)
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path, dpi=110)
 
 
 def main(argv: list[str] | None = None) -> None:

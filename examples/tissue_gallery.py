@@ -14,7 +14,7 @@ import argparse
 import numpy as np
 
 from dissect_env.tissue import PHANTOMS, RAB, generate_tissue, phantom, sample_region
-from dissect_env.viz import draw_surface
+from dissect_env.viz import draw_surface, save_figure
 
 
 def _draw_phantom_config(ax, name: str, k: int) -> None:
@@ -72,7 +72,7 @@ def main(argv: list[str] | None = None) -> None:
             _draw_phantom_config(fig.add_subplot(4, cols, (k + 1) * cols + c + 1), name, k)
     fig.axes[-1].legend(fontsize=6, loc="lower right")
     fig.tight_layout()
-    fig.savefig(args.out, dpi=100)
+    save_figure(fig, args.out, dpi=100)
     print(f"wrote {args.out}")
 
 

@@ -71,6 +71,8 @@ def learning_curve(out: Path, png: Path) -> int:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from dissect_env.viz import save_figure
+
     data = read_monitors(out)
     fig, ax = plt.subplots(figsize=(6, 3.5), dpi=100)
     if len(data):
@@ -85,8 +87,7 @@ def learning_curve(out: Path, png: Path) -> int:
     ax.set_ylabel("return")
     ax.set_title("PPO on TissueRetraction-v0 + BA-Net observations", fontsize=9)
     fig.tight_layout()
-    fig.savefig(png)
-    plt.close(fig)
+    save_figure(fig, png)
     return len(data)
 
 
