@@ -98,7 +98,7 @@ class BatchSolver:
             tissue_setup(m, mat, b, x)
             for m, mat, b, x in zip(self.meshes, self.materials, bcs, x0, strict=True)
         ]
-        return [SolveResult.from_outcome(o) for o in self.engine.solve(setups)]
+        return self.engine.solve(setups)
 
 
 def solve_batch(

@@ -75,6 +75,7 @@ from dissect_env.sim import kernels
 from dissect_env.sim.assembly import Topology, chunk_ranges
 from dissect_env.sim.contact import Obstacle, node_lengths
 from dissect_env.sim.linear import make_linear_solver
+from dissect_env.sim.result import SolveResult
 from dissect_env.sim.rigid import pins_rigid_motions, rigid_start
 
 _CHUNK = 256
@@ -194,24 +195,6 @@ class SolverOptions:
                 f"linear_solver: expected 'auto', 'direct', 'superlu' or 'cg', got "
                 f"{self.linear_solver!r}"
             )
-
-
-@dataclass
-class TissueOutcome:
-    """What the engine reports per tissue (SolveResult is built from it)."""
-
-    displacement: np.ndarray
-    converged: bool
-    newton_iterations: int
-    linear_iterations: int
-    factorizations: int
-    residual: float
-    energy_history: np.ndarray
-    history_step: np.ndarray
-    load_steps: int
-    message: str
-    contact_force: np.ndarray | None = None  # (n, 3) force of the obstacle on each node
-    penetration: float = 0.0  # deepest free node below the obstacle (m)
 
 
 @dataclass
@@ -567,7 +550,7 @@ class Engine:
         self._launch(kernels.masked_copy, self.N, [src, self.node_tissue, self.active, dst])
 
     # ------------------------------------------------------------------ the solve
-    def solve(self, setups: list[TissueSetup]) -> list[TissueOutcome]:
+    def solve(self, setups: list[TissueSetup]) -> list[SolveResult]:
         opt = self.options
         T = self.T
         off = self.topo.node_offsets
@@ -927,7 +910,7 @@ class Engine:
                 gap = ob.gap(x[free])
                 depth = float(max(0.0, -gap.min(initial=np.inf)))
             outcomes.append(
-                TissueOutcome(
+                SolveResult(
                     displacement=disp,
                     converged=bool(converged[i]),
                     newton_iterations=int(newton_it[i]),

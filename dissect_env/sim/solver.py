@@ -13,7 +13,6 @@ times; if the penetration still exceeds the tolerance the result says it did not
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
@@ -21,61 +20,13 @@ import scipy.sparse as sp
 from dissect_env.sim.assembly import mesh_topology
 from dissect_env.sim.boundary import BoundaryConditions
 from dissect_env.sim.material import Material
-from dissect_env.sim.newton import Engine, SolverOptions, TissueOutcome, TissueSetup
+from dissect_env.sim.newton import Engine, SolverOptions, TissueSetup
+from dissect_env.sim.result import SolveResult
 from dissect_env.tissue.mesh import TetMesh
 
 # Penalty stiffening when a converged solve leaves a node deeper than the tolerance.
 _STIFFEN = 10.0
 _STIFFEN_TRIES = 3
-
-
-@dataclass(frozen=True, eq=False)
-class SolveResult:
-    """Outcome of one static solve.
-
-    Attributes:
-        displacement: (N, 3) float32 metres; finite always. When `converged` is False it is the
-            last accepted iterate (every accepted iterate is finite).
-        converged: the final load step met the tolerance with all constrained nodes on target.
-        newton_iterations: Newton iterations over all load steps.
-        linear_iterations: CG iterations (iterative solver) or triangular solves (direct).
-        factorizations: tangent factorizations (direct) or preconditioner builds (CG); with
-            chord steps a direct solve may reuse one factorization for several iterations.
-        residual: final |r_free| / max(|f_ext|, |reaction|) (see `dissect_env.sim.newton`).
-        energy_history: (I,) float64 total potential energy (J) at each evaluated iterate.
-        history_step: (I,) int32 load-step attempt each history entry belongs to; within one
-            attempt the energy decreases once the constrained nodes have reached their target.
-        load_steps: load steps completed.
-        message: "converged", or why not, the cause first: supports that leave a rigid motion
-            free ("ill-posed", no iterations spent), tets collapsing on the load path, a
-            stalled Newton, or the iteration budget.
-        contact_force: (N, 3) float32 force (N) the obstacle exerts on each node (normal to it:
-            frictionless), or None without an obstacle; its sum is the total reaction.
-        penetration: depth (m) of the deepest free node below the obstacle (0 without one).
-    """
-
-    displacement: np.ndarray
-    converged: bool
-    newton_iterations: int
-    linear_iterations: int
-    factorizations: int
-    residual: float
-    energy_history: np.ndarray
-    history_step: np.ndarray
-    load_steps: int
-    message: str
-    contact_force: np.ndarray | None = None
-    penetration: float = 0.0
-
-    @classmethod
-    def from_outcome(cls, out: TissueOutcome) -> SolveResult:
-        """The engine's per-tissue outcome as a result: same fields, arrays float32, read-only."""
-        values = {f.name: getattr(out, f.name) for f in dataclasses.fields(cls)}
-        for name in ("displacement", "contact_force"):
-            if values[name] is not None:
-                values[name] = values[name].astype(np.float32)
-                values[name].setflags(write=False)
-        return cls(**values)
 
 
 def make_options(options: SolverOptions | None, overrides: dict) -> SolverOptions:
@@ -246,7 +197,7 @@ class StaticSolver:
 
     def _solve_one(self, bcs, x0) -> SolveResult:
         setup = tissue_setup(self.mesh, self.material, bcs, x0)
-        return SolveResult.from_outcome(self.engine.solve([setup])[0])
+        return self.engine.solve([setup])[0]
 
     # ------------------------------------------------------------- state functions
     def _state(self, displacement: np.ndarray, project: bool, tangent: bool, obstacle=None):
