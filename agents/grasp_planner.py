@@ -112,22 +112,35 @@ class GraspScore:
     converged: bool
 
 
-def simulate_peel(twin, grasp_point: np.ndarray, waypoints: np.ndarray, config) -> tuple:
-    """(max predicted exposure, max predicted strain, all solved) of grasping at `grasp_point`
-    and moving through `waypoints` on `twin`; the twin's state is restored afterwards."""
-    state = twin.save()
-    try:
-        twin.release()
-        if not twin.grasp(grasp_point):
-            return 0.0, 0.0, False
-        best, strain, ok = 0.0, 0.0, True
-        for p in waypoints:
+def run_plan(twin, waypoints, close, config) -> tuple[float, float, bool]:
+    """(max predicted exposure, max predicted strain, all solved) of moving the twin's tool
+    through `waypoints` with the jaw commands `close` (a closing jaw grasps there, an opening
+    one releases), stopping early on damage or success; the twin is left where it ends."""
+    best, strain, ok = 0.0, 0.0, True
+    for p, shut in zip(waypoints, close, strict=True):
+        if shut and not twin.is_grasping:
+            if not twin.grasp(p):
+                return 0.0, 0.0, False
+            continue
+        if not shut and twin.is_grasping:
+            twin.release()
+        if twin.is_grasping:
             ok &= twin.solve_tip(p)
             strain = max(strain, twin.max_strain())
             best = max(best, twin.exposure())
             if strain > config.damage_strain or best >= config.success_exposure:
                 break
-        return best, strain, ok
+    return best, strain, ok
+
+
+def simulate_peel(twin, grasp_point: np.ndarray, waypoints: np.ndarray, config) -> tuple:
+    """`run_plan` of grasping at `grasp_point` (after releasing any grasp) and moving through
+    `waypoints`; the twin's state is restored afterwards."""
+    state = twin.save()
+    try:
+        twin.release()
+        points = [np.asarray(grasp_point), *np.asarray(waypoints)]
+        return run_plan(twin, points, [True] * len(points), config)
     finally:
         twin.restore(state)
 

@@ -31,6 +31,7 @@ from agents.grasp_planner import (
     grasp_candidates,
     hinge_point,
     peel_arc,
+    run_plan,
     score_terms,
 )
 from agents.twin import DigitalTwin, TwinConfig, twin_error_mm
@@ -213,24 +214,9 @@ class ReplanningTestBench:
     def simulate(self, twin: DigitalTwin, plan: CandidatePlan) -> tuple[float, float, bool]:
         """(max exposure, max strain, all solved) predicted for `plan` from the twin's state;
         the twin is restored afterwards."""
-        gcfg = self.config.grasp
         state = twin.save()
-        best, strain, ok = 0.0, 0.0, True
         try:
-            for p, close in zip(plan.waypoints, plan.close, strict=True):
-                if close and not twin.is_grasping:
-                    if not twin.grasp(p):
-                        return 0.0, 0.0, False
-                    continue
-                if not close and twin.is_grasping:
-                    twin.release()
-                if twin.is_grasping:
-                    ok &= twin.solve_tip(p)
-                    strain = max(strain, twin.max_strain())
-                    best = max(best, twin.exposure())
-                    if strain > gcfg.damage_strain or best >= gcfg.success_exposure:
-                        break
-            return best, strain, ok
+            return run_plan(twin, plan.waypoints, plan.close, self.config.grasp)
         finally:
             twin.restore(state)
 
