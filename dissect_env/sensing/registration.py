@@ -64,6 +64,8 @@ import scipy.sparse as sp
 from scipy.sparse.linalg import splu
 from scipy.spatial import cKDTree
 
+from dissect_env.tissue.mesh import vertex_normals
+
 __all__ = ["Registration", "RegistrationConfig", "register_surface"]
 
 
@@ -232,16 +234,6 @@ def _cloud_normals(cloud: np.ndarray, tree: cKDTree, k: int, viewpoint) -> np.nd
 
 
 # ------------------------------------------------------------------------------- mesh helpers
-def _vertex_normals(x: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    p = x[faces]
-    fn = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
-    n = np.zeros_like(x)
-    for a in range(3):
-        np.add.at(n, faces[:, a], fn)
-    norm = np.linalg.norm(n, axis=1, keepdims=True)
-    return np.divide(n, norm, out=np.zeros_like(n), where=norm > 0)
-
-
 def _rotations(x, rest_edges, i, j, n: int, max_scale: float = 1.0):
     """ARAP local step: per node, the rotation best mapping its rest one-ring onto the current."""
     cur = x[i] - x[j]
@@ -379,7 +371,7 @@ def register_surface(
                 break
 
     # Matching decision at the final positions.
-    normals = _vertex_normals(x, fl)
+    normals = vertex_normals(x, fl)
     dist, nearest = qtree.query(x, k=1)
     compatible = np.einsum("ij,ij->i", normals, qn[nearest]) > config.normal_cos
     ok = cand & (dist <= config.max_distance) & compatible
@@ -395,7 +387,7 @@ def register_surface(
 def _iterate(x, lam, scale, fl, cand_idx, star, q, qtree, qn, e_rest, i, j, lap, config):
     """One local/global step from x: new correspondences, rotations and the linear solve."""
     n = x.shape[0]
-    normals = _vertex_normals(x, fl)
+    normals = vertex_normals(x, fl)
     w, c = _mesh_to_cloud(x, normals, cand_idx, q, qtree, qn, scale, config.normal_cos)
     btb, btq = _cloud_to_mesh(x, fl, star, q, qn, scale, config.normal_cos, config.cloud_weight, n)
     rot = _rotations(x, e_rest, i, j, n, config.max_scale)

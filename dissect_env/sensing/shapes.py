@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from dissect_env.tissue import TetMesh
+from dissect_env.tissue.mesh import triangle_normals, unit_rows
 
 # dVRK 8 mm EndoWrist-class instrument: 8 mm shaft; the jaws are modelled as thin capsules.
 SHAFT_RADIUS = 0.004
@@ -66,10 +67,7 @@ class TriangleMesh:
 
     def face_normals(self) -> np.ndarray:
         """(F, 3) float64 unit normals by the right-hand rule (zero for degenerate faces)."""
-        p = self.vertices.astype(np.float64)[self.faces]
-        n = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
-        norm = np.linalg.norm(n, axis=1, keepdims=True)
-        return np.divide(n, norm, out=np.zeros_like(n), where=norm > 0)
+        return unit_rows(triangle_normals(self.vertices, self.faces))
 
     def transformed(self, transform) -> TriangleMesh:
         """This mesh moved by a rigid (4, 4) transform (rotation then translation)."""

@@ -30,6 +30,28 @@ def signed_volumes(nodes: np.ndarray, tets: np.ndarray) -> np.ndarray:
     return np.einsum("ij,ij->i", np.cross(e1, e2), e3) / 6.0
 
 
+def triangle_normals(points: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(F, 3) float64 cross products (b - a) x (c - a): twice each triangle's area times its
+    unit normal, by the right-hand rule."""
+    p = np.asarray(points, dtype=np.float64)[faces]
+    return np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+
+
+def unit_rows(v: np.ndarray) -> np.ndarray:
+    """Each row of `v` scaled to unit length; zero rows stay zero."""
+    norm = np.linalg.norm(v, axis=1, keepdims=True)
+    return np.divide(v, norm, out=np.zeros_like(v), where=norm > 0)
+
+
+def vertex_normals(points: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(N, 3) float64 area-weighted unit normals of the triangle mesh (zero off the faces)."""
+    n = triangle_normals(points, faces)
+    out = np.zeros((len(points), 3))
+    for k in range(3):
+        np.add.at(out, faces[:, k], n)
+    return unit_rows(out)
+
+
 def boundary_faces(tets: np.ndarray) -> np.ndarray:
     """Triangles that belong to exactly one tet, oriented outward (tets must be positive)."""
     faces = tets[:, _TET_FACES].reshape(-1, 3)
@@ -171,21 +193,12 @@ class TetMesh:
 
     def face_normals(self, positions: np.ndarray | None = None) -> np.ndarray:
         """(K, 3) unit outward normals of the boundary faces (at rest or at `positions`)."""
-        x = self.nodes if positions is None else np.asarray(positions)
-        p = x.astype(np.float64)[self.faces]
-        n = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+        n = triangle_normals(self.nodes if positions is None else positions, self.faces)
         return n / np.linalg.norm(n, axis=1, keepdims=True)
 
     def vertex_normals(self, positions: np.ndarray | None = None) -> np.ndarray:
         """(N, 3) area-weighted outward normals; zero for interior nodes."""
-        x = self.nodes if positions is None else np.asarray(positions)
-        p = x.astype(np.float64)[self.faces]
-        n = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])  # twice the area times the normal
-        out = np.zeros((self.num_nodes, 3))
-        for k in range(3):
-            np.add.at(out, self.faces[:, k], n)
-        norm = np.linalg.norm(out, axis=1, keepdims=True)
-        return np.divide(out, norm, out=np.zeros_like(out), where=norm > 0)
+        return vertex_normals(self.nodes if positions is None else positions, self.faces)
 
     def surface_mask(self) -> np.ndarray:
         """(N,) bool, true on boundary nodes."""
