@@ -29,12 +29,7 @@ from banet.synthetic import SyntheticBlobs
 SMALL = UNetConfig(widths=(4, 8, 16), convs=(1, 2, 1))
 
 
-@pytest.fixture(autouse=True)
-def _threads():
-    old = torch.get_num_threads()
-    torch.set_num_threads(2)
-    yield
-    torch.set_num_threads(old)
+pytestmark = pytest.mark.usefixtures("two_torch_threads")
 
 
 def _randomize_batchnorm(model: nn.Module, seed: int = 0) -> None:

@@ -18,12 +18,7 @@ from banet.train import LOG_COLUMNS, TrainConfig, Trainer
 TINY = UNetConfig(widths=(4, 8, 16), convs=(1, 1, 1), dropout=0.1)
 
 
-@pytest.fixture(autouse=True)
-def _threads():
-    old = torch.get_num_threads()
-    torch.set_num_threads(2)
-    yield
-    torch.set_num_threads(old)
+pytestmark = pytest.mark.usefixtures("two_torch_threads")
 
 
 def _config(**kw) -> TrainConfig:

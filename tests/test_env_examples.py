@@ -3,34 +3,21 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
-from pathlib import Path
-
-ROOT = Path(__file__).resolve().parents[1]
 
 
-def run(*args: str) -> str:
-    out = subprocess.run(
-        [sys.executable, *args], cwd=ROOT, capture_output=True, text=True, timeout=600
-    )
-    assert out.returncode == 0, out.stderr[-3000:]
-    return out.stdout
-
-
-def test_bench_env_prints_steps_per_second():
+def test_bench_env_prints_steps_per_second(run):
     text = run("examples/bench_env.py", "--steps", "30")
     assert "steps/s (step calls only)" in text and "FEM solve" in text
     text = run("examples/bench_env.py", "--vector", "--num-envs", "2", "--steps", "5")
     assert "total env steps/s" in text
 
 
-def test_eval_scripted_prints_success_rates():
+def test_eval_scripted_prints_success_rates(run):
     text = run("examples/eval_scripted.py", "--episodes", "2")
     assert "scripted/oracle" in text and "random" in text and "success" in text
 
 
-def test_train_ppo_small_saves_policy_curve_and_evaluation(tmp_path):
+def test_train_ppo_small_saves_policy_curve_and_evaluation(run, tmp_path):
     text = run("examples/train_ppo.py", "--small", "--untrained", "--out", str(tmp_path))
     for name in ("ppo_policy.zip", "vecnormalize.pkl", "learning_curve.png", "evaluation.json"):
         assert (tmp_path / name).stat().st_size > 0, name

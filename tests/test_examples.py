@@ -1,39 +1,25 @@
 """Every example and benchmark entry point runs headless on small settings."""
 
-import subprocess
-import sys
-from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def run(*args: str) -> str:
-    out = subprocess.run(
-        [sys.executable, *args], cwd=ROOT, capture_output=True, text=True, timeout=600
-    )
-    assert out.returncode == 0, out.stderr[-3000:]
-    return out.stdout
-
-
-def test_tissue_gallery(tmp_path):
+def test_tissue_gallery(run, tmp_path):
     png = tmp_path / "gallery.png"
     run("examples/tissue_gallery.py", "--out", str(png), "--seed", "1")
     assert png.stat().st_size > 50_000
 
 
-def test_bench_tissue_prints_figures():
+def test_bench_tissue_prints_figures(run):
     text = run("-m", "dissect_env.cli", "bench-tissue", "--count", "3")
     assert "tissues per second" in text and "min dihedral angle" in text
 
 
-def test_demo_writes_picture_and_vtk(tmp_path):
+def test_demo_writes_picture_and_vtk(run, tmp_path):
     text = run("-m", "dissect_env.cli", "demo", "--out", str(tmp_path), "--lift", "0.03")
     assert "converged=True" in text
     assert (tmp_path / "demo.png").stat().st_size > 20_000
     assert (tmp_path / "demo.vtk").read_text().startswith("# vtk DataFile")
 
 
-def test_banet_bench_prints_latency():
+def test_banet_bench_prints_latency(run):
     text = run("-m", "banet.cli", "bench", "--random-weights", "--repeats", "2")
     assert "whole prediction" in text and "voxelization" in text
 
@@ -45,6 +31,6 @@ def test_cli_material_choices_match_the_simulator():
     assert set(MODELS) == set(SIM_MODELS)
 
 
-def test_bench_lifts_runs():
+def test_bench_lifts_runs(run):
     text = run("examples/bench_lifts.py", "--seeds", "2", "--models", "neohookean_log")
     assert "2/2 lifts converged" in text
