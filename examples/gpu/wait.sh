@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# Call 4: wait for the pipeline to finish (training, evaluation) and bring everything back.
+# Calls 3, 4, ...: wait for the pipeline (up to WAIT_SECONDS or until it is done), then bring back
+# its logs and the best weights so far.
 source "$(dirname "$0")/common.sh"
 end=$(( $(date +%s) + ${WAIT_SECONDS:-560} ))
 while [ $(date +%s) -lt $end ] && ! grep -q "done" /tmp/pipe/state 2>/dev/null; do sleep 10; done

@@ -1,7 +1,0 @@
-#!/usr/bin/env bash
-# Call 3: the pipeline trains; wait, then bring back its logs and the best weights so far.
-source "$(dirname "$0")/common.sh"
-end=$(( $(date +%s) + ${WAIT_SECONDS:-560} ))
-while [ $(date +%s) -lt $end ] && ! grep -q "done" /tmp/pipe/state 2>/dev/null; do sleep 10; done
-nvidia-smi --query-gpu=utilization.gpu,memory.used --format=csv
-source "$(dirname "$0")/collect.sh"
