@@ -3,6 +3,7 @@
 # the training and test sets, a one-cycle schedule sized to the time left, training, evaluation.
 # Reads PIPE_DEADLINE (unix time by which training must end) and GEN_WORKERS; writes /tmp/pipe/
 # (logs, state) and $RUN (checkpoints); collect.sh copies what matters to $OUT in each call.
+# TRAIN_ARGS (for example "--lr 1e-2") are passed on to `banet train`.
 source "$(dirname "$0")/common.sh"
 P=${PIPE:-/tmp/pipe}
 mkdir -p $P
@@ -18,7 +19,7 @@ EPOCHS=$(python3 examples/gpu/plan_epochs.py --device $DEV --repeats ${PLAN_REPE
 MINUTES=$(python3 -c "import time; print(round(max(1.0, ($PIPE_DEADLINE - time.time()) / 60), 2))")
 state "train: $EPOCHS epochs, at most $MINUTES minutes"
 python3 -m banet.cli train --data $DATA/train --out $RUN --device $DEV --preload --num-workers 8 \
-  --no-deterministic --epochs ${EPOCHS:-40} --max-minutes $MINUTES --no-progress > $P/train.txt 2>&1 || state "train exited $?"
+  --no-deterministic --epochs ${EPOCHS:-40} --max-minutes $MINUTES --no-progress ${TRAIN_ARGS:-} > $P/train.txt 2>&1 || state "train exited $?"
 cp $RUN/log.csv $P/ 2>/dev/null
 state "evaluate"
 python3 -m banet.cli evaluate --test $DATA/test --weights $RUN/best.pt --out $P/eval --device $DEV \
