@@ -3,7 +3,8 @@
 # data/training pipeline, then CPU == CUDA tests and the GPU benchmarks while it generates data.
 # PIPE_MINUTES: minutes from now by which training must end (the pipeline evaluates after).
 # BENCH=all (default) runs every benchmark; BENCH=env only the vector env (the others were
-# measured on 2026-12-14, see the README), leaving the CPUs to the data generation.
+# measured on 2026-12-14, see the README), leaving the CPUs to the data generation; BENCH=none
+# none of them.
 source "$(dirname "$0")/common.sh"
 python3 .warp-b/install.py || exit 1
 python3 -c "import lzma, shutil; shutil.copyfileobj(lzma.open('.warp-c/warp-clang.so.xz'), open('/tmp/warp/site/warp/bin/warp-clang.so', 'wb'))" || exit 1
@@ -16,6 +17,10 @@ log "pipeline started, training ends by $(date -d @$PIPE_DEADLINE +%T)"
 T0=$(date +%s)
 # Runs a benchmark only while the call has time left (the call must end within its 10 minutes).
 step() { if [ $(( $(date +%s) - T0 )) -lt ${STEP_LIMIT:-520} ]; then timeout "$@"; else echo "skipped (no time left): $*"; fi; }
+if [ "${BENCH:-all}" = none ]; then
+  sleep 5; source "$(dirname "$0")/collect.sh"
+  exit 0
+fi
 if [ "${BENCH:-all}" = env ]; then
   log "vector env on CUDA"
   step 400 python3 examples/bench_env.py --vector --num-envs 256 --device cuda --steps 20 --tissue-pool 256 --pool-workers 8 2>&1 | grep -v "^Module" | tail -14 | tee "$OUT/bench_env_cuda.txt"

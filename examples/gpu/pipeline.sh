@@ -11,18 +11,25 @@ state() { echo "$(date +%T) $*" >> $P/state; }
 state "training set"
 python3 -m banet.cli generate --num-samples ${NUM_TRAIN:-5000} --out $DATA/train --seed 1 \
   --workers ${GEN_WORKERS:-13} --no-progress > $P/generate_train.txt 2>&1 || { state "failed: training set"; exit 1; }
-state "test set"
-python3 -m banet.cli generate --num-samples ${NUM_TEST:-380} --out $DATA/test --seed 2 \
-  --workers ${GEN_WORKERS:-13} --no-progress > $P/generate_test.txt 2>&1 || { state "failed: test set"; exit 1; }
-cp $DATA/train/manifest.json $P/train_manifest.json; cp $DATA/test/manifest.json $P/test_manifest.json
+# NUM_TEST=0: no test set and no evaluation here (the same seed gives the same test set on a CPU
+# machine, where `banet evaluate` can run instead; this leaves the GPU time to training).
+if [ "${NUM_TEST:-380}" != 0 ]; then
+  state "test set"
+  python3 -m banet.cli generate --num-samples ${NUM_TEST:-380} --out $DATA/test --seed 2 \
+    --workers ${GEN_WORKERS:-13} --no-progress > $P/generate_test.txt 2>&1 || { state "failed: test set"; exit 1; }
+  cp $DATA/test/manifest.json $P/test_manifest.json
+fi
+cp $DATA/train/manifest.json $P/train_manifest.json
 EPOCHS=$(python3 examples/gpu/plan_epochs.py --device $DEV --repeats ${PLAN_REPEATS:-12} ${PLAN_ARGS:-} --train $DATA/train --deadline $PIPE_DEADLINE 2>> $P/state)
 MINUTES=$(python3 -c "import time; print(round(max(1.0, ($PIPE_DEADLINE - time.time()) / 60), 2))")
 state "train: $EPOCHS epochs, at most $MINUTES minutes"
 python3 -m banet.cli train --data $DATA/train --out $RUN --device $DEV --preload --num-workers 8 \
   --no-deterministic --epochs ${EPOCHS:-40} --max-minutes $MINUTES --no-progress ${TRAIN_ARGS:-} > $P/train.txt 2>&1 || state "train exited $?"
 cp $RUN/log.csv $P/ 2>/dev/null
-state "evaluate"
-python3 -m banet.cli evaluate --test $DATA/test --weights $RUN/best.pt --out $P/eval --device $DEV \
-  --workers ${EVAL_WORKERS:-15} --no-progress > $P/evaluate.txt 2>&1 || state "evaluate exited $?"
-python3 -m banet.cli inspect $DATA/test --png $P/eval/inspect_test.png > $P/inspect_test.txt 2>&1
+if [ "${NUM_TEST:-380}" != 0 ]; then
+  state "evaluate"
+  python3 -m banet.cli evaluate --test $DATA/test --weights $RUN/best.pt --out $P/eval --device $DEV \
+    --workers ${EVAL_WORKERS:-15} --no-progress > $P/evaluate.txt 2>&1 || state "evaluate exited $?"
+  python3 -m banet.cli inspect $DATA/test --png $P/eval/inspect_test.png > $P/inspect_test.txt 2>&1
+fi
 state "done"
