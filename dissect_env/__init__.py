@@ -11,7 +11,7 @@ def _register_envs() -> None:
         return
     retraction = {
         "entry_point": "dissect_env.envs.retraction:TissueRetractionEnv",
-        "vector_entry_point": "dissect_env.envs.vector:TissueRetractionVectorEnv",
+        "vector_entry_point": "dissect_env.envs.sharded:make_vector_env",
     }
     envs = {
         "TissueRetraction-v0": {**retraction, "kwargs": {}},

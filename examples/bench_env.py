@@ -14,6 +14,8 @@ once the solves run on the GPU. Timings on a shared machine are noisy.
     python examples/bench_env.py --vector --num-envs 32 --tissue-pool 64   # pooled flaps
     python examples/bench_env.py --vector --num-envs 256 --device cuda --steps 50 \
         --tissue-pool 256 --pool-workers 15
+    python examples/bench_env.py --vector --num-envs 1024 --shards 8 --device cuda \
+        --tissue-pool 256 --pool-workers 15             # 8 worker processes
 """
 
 from __future__ import annotations
@@ -85,24 +87,11 @@ def bench_single(args) -> None:
     )
 
 
-def bench_vector(args) -> None:
+def _drive(venv, n: int, steps: int, seed: int, warm: int = 3, on_warm=None) -> dict:
+    """Steps `venv` with one scripted (oracle) policy per sub-env for `warm` + `steps` vector
+    steps; times the step calls and the whole loop after the first `warm`."""
     from agents.scripted import ScriptedConfig, ScriptedRetraction
-    from dissect_env.envs.vector import TissueRetractionVectorEnv
 
-    n = args.num_envs
-    venv = TissueRetractionVectorEnv(
-        n,
-        device=args.device,
-        resample_tissue=not args.keep_tissues,
-        tissue_pool=args.tissue_pool,
-        tissue_pool_seed=args.pool_seed,
-        tissue_pool_workers=args.pool_workers,
-    )
-    if venv.tissue_pool is not None:
-        print(
-            f"tissue pool: {len(venv.tissue_pool)} flaps meshed in {venv.pool_seconds:.1f} s "
-            f"({args.pool_workers} workers)"
-        )
     policies = [ScriptedRetraction(ScriptedConfig(source="oracle")) for _ in range(n)]
 
     def split(obs, infos, i):
@@ -111,24 +100,20 @@ def bench_vector(args) -> None:
         }
 
     t0 = time.perf_counter()
-    obs, infos = venv.reset(seed=args.seed)
+    obs, infos = venv.reset(seed=seed)
     reset_seconds = time.perf_counter() - t0
     for i, p in enumerate(policies):
         p.reset(*split(obs, infos, i))
     last = [split(obs, infos, i)[1] for i in range(n)]
-    warm = 3
-    steps = grasped = 0
+    done_steps = grasped = 0
     start = None
-    timers = {name: _Timer(venv, name) for name in ("_begin", "_solve_all")}
     step_seconds = 0.0
-    for k in range(args.steps + warm):
+    for k in range(steps + warm):
         if k == warm:
             start = time.perf_counter()
-            venv.solve_seconds = venv.build_seconds = venv.reset_seconds = 0.0
-            venv.sense_seconds = step_seconds = 0.0
-            venv.resets = venv.solver_builds = 0
-            for t in timers.values():
-                t.seconds = 0.0
+            step_seconds = 0.0
+            if on_warm is not None:
+                on_warm()
         actions = np.stack(
             [p.act(split(obs, infos, i)[0], last[i]) for i, p in enumerate(policies)]
         )
@@ -143,13 +128,62 @@ def bench_vector(args) -> None:
             if k >= warm:
                 grasped += bool(info_i.get("is_grasping", False))
         if k >= warm:
-            steps += n
-    total = time.perf_counter() - start
+            done_steps += n
+    return {
+        "steps": done_steps,
+        "grasped": grasped,
+        "step_seconds": step_seconds,
+        "total": time.perf_counter() - start,
+        "first_reset": reset_seconds,
+    }
+
+
+def _print_totals(label: str, run: dict, vector_steps: int) -> None:
+    steps, total = run["steps"], run["total"]
     print(
-        f"vector env, {n} envs on {args.device}: {steps} env steps, {grasped} grasping "
-        f"(first reset {reset_seconds:.1f} s)"
+        f"{label}: {steps} env steps, {run['grasped']} grasping "
+        f"(first reset {run['first_reset']:.1f} s)"
     )
-    print(f"  total env steps/s: {steps / total:8.1f}  ({args.steps / total:.2f} vector steps/s)")
+    print(f"  total env steps/s: {steps / total:8.1f}  ({vector_steps / total:.2f} vector steps/s)")
+    print(
+        f"  env steps/s in step calls: {steps / run['step_seconds']:8.1f}  (the rest of the loop "
+        f"is the {steps // vector_steps} scripted policies, "
+        f"{1e3 * (total - run['step_seconds']) / steps:.3f} ms per sub-env step)"
+    )
+
+
+def bench_vector(args) -> None:
+    from dissect_env.envs.vector import TissueRetractionVectorEnv
+
+    if args.shards > 1:
+        bench_sharded(args)
+        return
+    n = args.num_envs
+    venv = TissueRetractionVectorEnv(
+        n,
+        device=args.device,
+        resample_tissue=not args.keep_tissues,
+        tissue_pool=args.tissue_pool,
+        tissue_pool_seed=args.pool_seed,
+        tissue_pool_workers=args.pool_workers,
+    )
+    if venv.tissue_pool is not None:
+        print(
+            f"tissue pool: {len(venv.tissue_pool)} flaps meshed in {venv.pool_seconds:.1f} s "
+            f"({args.pool_workers} workers)"
+        )
+    timers = {name: _Timer(venv, name) for name in ("_begin", "_solve_all")}
+
+    def zero():
+        venv.solve_seconds = venv.build_seconds = venv.reset_seconds = 0.0
+        venv.sense_seconds = 0.0
+        venv.resets = venv.solver_builds = 0
+        for t in timers.values():
+            t.seconds = 0.0
+
+    run = _drive(venv, n, args.steps, args.seed, on_warm=zero)
+    steps, total, step_seconds = run["steps"], run["total"], run["step_seconds"]
+    _print_totals(f"vector env, {n} envs on {args.device}", run, args.steps)
     resets = max(venv.resets, 1)
     print(
         f"  autoresets: {venv.resets} ({1e3 * venv.reset_seconds / resets:.1f} ms each, "
@@ -175,6 +209,44 @@ def bench_vector(args) -> None:
     )
 
 
+def bench_sharded(args) -> None:
+    """The sharded vector env: `args.shards` worker processes of batched vector envs."""
+    from dissect_env.envs.sharded import ShardedRetractionVectorEnv
+
+    n = args.num_envs
+    t0 = time.perf_counter()
+    venv = ShardedRetractionVectorEnv(
+        n,
+        args.shards,
+        device=args.device,
+        resample_tissue=not args.keep_tissues,
+        tissue_pool=args.tissue_pool,
+        tissue_pool_seed=args.pool_seed,
+        tissue_pool_workers=args.pool_workers,
+    )
+    print(
+        f"{args.shards} shards of {venv.sizes[0]} sub-envs started in "
+        f"{time.perf_counter() - t0:.1f} s"
+    )
+    before: list[dict] = []
+    try:
+        run = _drive(venv, n, args.steps, args.seed, on_warm=lambda: before.extend(venv.stats()))
+        after = venv.stats()
+    finally:
+        venv.close()
+    _print_totals(
+        f"sharded vector env, {n} envs in {args.shards} shards on {args.device}", run, args.steps
+    )
+    total = run["total"]
+    delta = [{k: a[k] - b[k] for k in a} for a, b in zip(after, before, strict=True)]
+    resets = sum(d["resets"] for d in delta)
+    solve = [d["solve_seconds"] / total for d in delta]
+    print(
+        f"  autoresets: {resets}; solver rebuilds: {sum(d['solver_builds'] for d in delta)}; "
+        f"batched FEM solve per shard: {100 * min(solve):.1f}-{100 * max(solve):.1f} % of the time"
+    )
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description="TissueRetraction-v0 steps per second.")
     parser.add_argument("--device", default="cpu", help="cpu or cuda (FEM and ray casting)")
@@ -196,6 +268,12 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--pool-seed", type=int, default=0, help="seed of the tissue pool")
     parser.add_argument(
         "--pool-workers", type=int, default=0, help="processes that mesh the pool (0: this one)"
+    )
+    parser.add_argument(
+        "--shards",
+        type=int,
+        default=1,
+        help="vector env: worker processes, each a batched vector env (1: in this process)",
     )
     parser.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     parser.add_argument("--seed", type=int, default=0)

@@ -199,24 +199,9 @@ class TissueRetractionVectorEnv(VectorEnv):
     def reset(self, *, seed: int | list[int | None] | None = None, options: dict | None = None):
         """Reset all sub-envs, or those of ``options["reset_mask"]`` ((num_envs,) bool)."""
         options = dict(options or {})
-        mask = options.pop("reset_mask", None)
+        mask, seeds = parse_reset(self.num_envs, seed, options.pop("reset_mask", None))
         if mask is None:
             mask = np.ones(self.num_envs, dtype=bool)
-        else:
-            mask = np.asarray(mask)
-            if mask.shape != (self.num_envs,) or mask.dtype != np.bool_ or not mask.any():
-                raise ValueError(
-                    f"options['reset_mask']: expected a ({self.num_envs},) bool array with a "
-                    f"True entry, got {mask!r}"
-                )
-        if seed is None:
-            seeds = [None] * self.num_envs
-        elif isinstance(seed, int | np.integer):
-            seeds = [int(seed) + i for i in range(self.num_envs)]
-        else:
-            seeds = list(seed)
-            if len(seeds) != self.num_envs:
-                raise ValueError(f"seed: expected {self.num_envs} seeds, got {len(seeds)}")
         infos: dict[str, Any] = {}
         obs_list = []
         for i in range(self.num_envs):
@@ -529,6 +514,27 @@ class _BatchSurfaceDistance:
         if len(self._edges) > 2 * len(live):
             self._edges = {i: v for i, v in self._edges.items() if i in live}
         return out
+
+
+def parse_reset(num_envs: int, seed, mask) -> tuple[np.ndarray | None, list]:
+    """A vector reset's ``options["reset_mask"]`` (checked; None = all) and its per-sub-env
+    seeds (an int s seeds sub-env i with s + i; a list gives one per sub-env)."""
+    if mask is not None:
+        mask = np.asarray(mask)
+        if mask.shape != (num_envs,) or mask.dtype != np.bool_ or not mask.any():
+            raise ValueError(
+                f"options['reset_mask']: expected a ({num_envs},) bool array with a "
+                f"True entry, got {mask!r}"
+            )
+    if seed is None:
+        seeds = [None] * num_envs
+    elif isinstance(seed, int | np.integer):
+        seeds = [int(seed) + i for i in range(num_envs)]
+    else:
+        seeds = list(seed)
+        if len(seeds) != num_envs:
+            raise ValueError(f"seed: expected {num_envs} seeds, got {len(seeds)}")
+    return mask, seeds
 
 
 def _check_pool_args(pool, seed, workers) -> None:

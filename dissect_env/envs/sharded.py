@@ -1,0 +1,335 @@
+"""Many retraction tasks over several worker processes, each a batched vector env.
+
+One process runs the Python of its sub-envs (IK, jaws, sensing, rewards) one after the other,
+about 1 ms per sub-env step on a CPU core, so one `TissueRetractionVectorEnv` tops out near
+1000 env steps/s however fast its batched FEM is. `ShardedRetractionVectorEnv` splits
+`num_envs` sub-envs into `shards` contiguous groups, runs one `TissueRetractionVectorEnv` per
+group in a spawned process (each with its own batched FEM, all on the same GPU when
+``device="cuda"``) and steps the groups in parallel: the batched solves of one group overlap
+with the Python of the others.
+
+    envs = gym.make_vec("TissueRetraction-v0", num_envs=1024, shards=8, device="cuda",
+                        tissue_pool=256)
+
+Sub-env i gets the same episodes as sub-env i of the unsharded env with the same arguments and
+seed: ``reset(seed=s)`` seeds sub-env i with s + i in both, and a ``tissue_pool=K`` is meshed
+once here and sent to every shard (so all shards draw from the same K flaps). Observations,
+rewards and infos are those of the shards, concatenated in sub-env order (infos keep
+Gymnasium's ``_key`` masks; "final_obs" and "final_info" too). The sub-env objects live in the
+workers: ``envs`` is not available here; `stats()` returns each shard's timing counters.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import multiprocessing
+import os
+import traceback
+from typing import Any
+
+import numpy as np
+from gymnasium.vector import VectorEnv
+from gymnasium.vector.utils import batch_space
+
+from dissect_env.envs.vector import parse_reset
+
+# Counters of `TissueRetractionVectorEnv` that `stats()` reports per shard.
+_STATS = (
+    "solve_seconds",
+    "build_seconds",
+    "solver_builds",
+    "reset_seconds",
+    "resets",
+    "sense_seconds",
+    "pool_seconds",
+)
+_THREAD_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
+
+
+def make_vector_env(num_envs: int = 1, shards: int = 1, **kwargs) -> VectorEnv:
+    """The vector entry point of TissueRetraction-v0: one batched vector env (``shards=1``)
+    or `shards` of them in worker processes."""
+    from dissect_env.envs.vector import TissueRetractionVectorEnv
+
+    if isinstance(shards, bool) or not isinstance(shards, int | np.integer) or shards < 1:
+        raise ValueError(f"shards: expected an int >= 1, got {shards!r}")
+    if shards == 1:
+        return TissueRetractionVectorEnv(num_envs, **kwargs)
+    return ShardedRetractionVectorEnv(num_envs, shards, **kwargs)
+
+
+def shard_sizes(num_envs: int, shards: int) -> list[int]:
+    """Sizes of `shards` contiguous groups of `num_envs` sub-envs, as equal as possible."""
+    base, extra = divmod(num_envs, shards)
+    return [base + (k < extra) for k in range(shards)]
+
+
+def _worker(conn, num_envs: int, kwargs: dict) -> None:
+    """A shard: builds its vector env, then answers commands until "close"."""
+    try:
+        import torch
+
+        torch.set_num_threads(1)
+        from dissect_env.envs.vector import TissueRetractionVectorEnv
+
+        venv = TissueRetractionVectorEnv(num_envs, **kwargs)
+        conn.send(("ok", (venv.single_observation_space, venv.single_action_space, venv.metadata)))
+    except BaseException:
+        conn.send(("error", traceback.format_exc()))
+        conn.close()
+        return
+    while True:
+        try:
+            cmd, data = conn.recv()
+        except EOFError:  # the parent is gone
+            break
+        try:
+            if cmd == "reset":
+                out = venv.reset(seed=data[0], options=data[1])
+            elif cmd == "step":
+                out = venv.step(data)
+            elif cmd == "stats":
+                out = {name: getattr(venv, name) for name in _STATS}
+            elif cmd == "render":
+                out = venv.render()
+            elif cmd == "close":
+                venv.close()
+                conn.send(("ok", None))
+                break
+            else:
+                raise ValueError(f"unknown command {cmd!r}")
+            conn.send(("ok", out))
+        except BaseException:
+            conn.send(("error", traceback.format_exc()))
+    conn.close()
+
+
+@contextlib.contextmanager
+def _single_threaded_children():
+    """Spawned workers start with one BLAS/OpenMP thread each (they inherit the environment
+    at start; many shards with a thread per core each would oversubscribe the CPU)."""
+    saved = {k: os.environ.get(k) for k in _THREAD_VARS}
+    os.environ.update({k: "1" for k in _THREAD_VARS})
+    try:
+        yield
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+class ShardedRetractionVectorEnv(VectorEnv):
+    """`num_envs` retraction tasks in `shards` worker processes; see the module docstring.
+
+    Args:
+        num_envs: number of sub-envs (>= shards).
+        shards: number of worker processes (>= 2; `make_vector_env` gives one in-process env
+            for 1).
+        tissue_pool: as for `TissueRetractionVectorEnv` (an int K is meshed here, once, with
+            ``tissue_pool_seed`` and ``tissue_pool_workers``, and shared by all shards).
+        **kwargs: everything else `TissueRetractionVectorEnv` takes (config, autoreset_mode,
+            device, ...), the same for every shard.
+    """
+
+    def __init__(self, num_envs: int, shards: int, tissue_pool=None, **kwargs):
+        if not (isinstance(num_envs, int) and num_envs >= 1):
+            raise ValueError(f"num_envs: expected an int >= 1, got {num_envs!r}")
+        if isinstance(shards, bool) or not isinstance(shards, int) or not 2 <= shards <= num_envs:
+            raise ValueError(f"shards: expected an int in [2, num_envs={num_envs}], got {shards!r}")
+        self._closed_workers = True
+        if isinstance(tissue_pool, int | np.integer) and not isinstance(tissue_pool, bool):
+            from dissect_env.envs.tissue_pool import TissuePool
+            from dissect_env.envs.vector import _check_pool_args
+
+            seed = kwargs.pop("tissue_pool_seed", 0)
+            workers = kwargs.pop("tissue_pool_workers", 0)
+            _check_pool_args(tissue_pool, seed, workers)
+            config = kwargs.get("config")
+            tissue_config = None if config is None else config.tissue_config
+            tissue_pool = TissuePool(int(tissue_pool), seed, tissue_config, workers)
+        if tissue_pool is not None:
+            kwargs["tissue_pool"] = tissue_pool
+        self.num_envs = num_envs
+        self.sizes = shard_sizes(num_envs, shards)
+        self._bounds = np.concatenate([[0], np.cumsum(self.sizes)]).astype(int)
+        ctx = multiprocessing.get_context("spawn")
+        self._conns, self._procs = [], []
+        with _single_threaded_children():
+            for size in self.sizes:
+                parent, child = ctx.Pipe()
+                proc = ctx.Process(target=_worker, args=(child, size, kwargs), daemon=True)
+                proc.start()
+                child.close()
+                self._conns.append(parent)
+                self._procs.append(proc)
+        self._closed_workers = False
+        try:
+            first = self._gather()[0]
+        except BaseException:
+            self._stop_workers()
+            raise
+        single_obs, single_act, metadata = first
+        self.single_observation_space = single_obs
+        self.single_action_space = single_act
+        self.observation_space = batch_space(single_obs, num_envs)
+        self.action_space = batch_space(single_act, num_envs)
+        self.metadata = dict(metadata)
+        self.render_mode = kwargs.get("render_mode")
+        self._obs: dict | None = None
+
+    # ------------------------------------------------------------------ plumbing
+    def _gather(self, shards: list[int] | None = None) -> list:
+        """The answers of `shards` (default all), raising the first worker error."""
+        shards = range(len(self._conns)) if shards is None else shards
+        answers, error = [], None
+        for k in shards:
+            try:
+                status, value = self._conns[k].recv()
+            except EOFError:
+                status, value = "error", "the worker process ended"
+            if status != "ok" and error is None:
+                error = f"shard {k} (sub-envs {self._bounds[k]}-{self._bounds[k + 1] - 1}): {value}"
+            answers.append(value)
+        if error is not None:
+            raise RuntimeError(error)
+        return answers
+
+    def _slice(self, k: int) -> slice:
+        return slice(self._bounds[k], self._bounds[k + 1])
+
+    # ------------------------------------------------------------------ gym API
+    def reset(self, *, seed: int | list[int | None] | None = None, options: dict | None = None):
+        """Reset all sub-envs, or those of ``options["reset_mask"]`` ((num_envs,) bool)."""
+        options = dict(options or {})
+        mask, seeds = parse_reset(self.num_envs, seed, options.pop("reset_mask", None))
+        if self._obs is None and mask is not None and not mask.all():
+            raise ValueError("options['reset_mask']: the first reset must reset every sub-env")
+        asked = []
+        for k, conn in enumerate(self._conns):
+            s = self._slice(k)
+            opts = dict(options)
+            if mask is not None:
+                if not mask[s].any():
+                    continue
+                opts["reset_mask"] = mask[s]
+            conn.send(("reset", (seeds[s], opts)))
+            asked.append(k)
+        answers = dict(zip(asked, self._gather(asked), strict=True))
+        obs_parts, info_parts = [], []
+        for k in range(len(self._conns)):
+            if k in answers:
+                obs_k, info_k = answers[k]
+            else:
+                obs_k = {key: v[self._slice(k)] for key, v in self._obs.items()}
+                info_k = {}
+            obs_parts.append(obs_k)
+            info_parts.append(info_k)
+        self._obs = _concat_obs(obs_parts)
+        return _copy(self._obs), concat_infos(info_parts, self.sizes)
+
+    def step(self, actions):
+        if self._obs is None:
+            raise RuntimeError("step: call reset() before step()")
+        actions = np.asarray(actions)
+        if actions.shape != (self.num_envs, *self.single_action_space.shape):
+            raise ValueError(
+                f"actions: expected shape ({self.num_envs}, "
+                f"{', '.join(map(str, self.single_action_space.shape))}), got {actions.shape}"
+            )
+        for k, conn in enumerate(self._conns):
+            conn.send(("step", actions[self._slice(k)]))
+        parts = self._gather()
+        self._obs = _concat_obs([p[0] for p in parts])
+        rewards = np.concatenate([p[1] for p in parts])
+        terms = np.concatenate([p[2] for p in parts])
+        truncs = np.concatenate([p[3] for p in parts])
+        infos = concat_infos([p[4] for p in parts], self.sizes)
+        return _copy(self._obs), rewards, terms, truncs, infos
+
+    def stats(self) -> list[dict]:
+        """Each shard's timing counters (those of `TissueRetractionVectorEnv`)."""
+        for conn in self._conns:
+            conn.send(("stats", None))
+        return self._gather()
+
+    def render(self):
+        if self.render_mode != "rgb_array":
+            return None
+        for conn in self._conns:
+            conn.send(("render", None))
+        return tuple(frame for part in self._gather() for frame in part)
+
+    def _stop_workers(self) -> None:
+        if self._closed_workers:
+            return
+        self._closed_workers = True
+        for conn in self._conns:
+            with contextlib.suppress(OSError, BrokenPipeError):
+                conn.send(("close", None))
+        for conn in self._conns:
+            with contextlib.suppress(OSError, EOFError):
+                if conn.poll(10.0):
+                    conn.recv()
+            conn.close()
+        for proc in self._procs:
+            proc.join(timeout=10.0)
+            if proc.is_alive():
+                proc.terminate()
+
+    def close_extras(self, **kwargs) -> None:
+        self._stop_workers()
+
+
+def _copy(obs: dict) -> dict:
+    return {k: np.array(v, copy=True) for k, v in obs.items()}
+
+
+def _concat_obs(parts: list[dict]) -> dict:
+    return {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
+
+
+def _full_like(value: np.ndarray, n: int) -> np.ndarray:
+    if value.dtype == object:
+        return np.full((n, *value.shape[1:]), None, dtype=object)
+    return np.zeros((n, *value.shape[1:]), dtype=value.dtype)
+
+
+def concat_infos(parts: list[dict], sizes: list[int]) -> dict[str, Any]:
+    """Gymnasium vector infos of consecutive groups of sub-envs -> the infos of all of them.
+
+    Each part is a dict of arrays over its group (with ``_key`` masks, nested dicts for
+    "final_info" or "reward_terms"); a key that a group lacks is masked out for it.
+    """
+    n = int(sum(sizes))
+    bounds = np.concatenate([[0], np.cumsum(sizes)]).astype(int)
+    keys: list[str] = []
+    for part in parts:
+        keys.extend(k for k in part if not k.startswith("_") and k not in keys)
+    out: dict[str, Any] = {}
+    for key in keys:
+        present = [(k, p[key]) for k, p in enumerate(parts) if key in p]
+        if isinstance(present[0][1], dict):
+            nested = [p.get(key, {}) for p in parts]
+            out[key] = concat_infos(nested, sizes)
+        else:
+            full = _full_like(np.asarray(present[0][1]), n)
+            for k, value in present:
+                full[bounds[k] : bounds[k + 1]] = value
+            out[key] = full
+        mask = np.zeros(n, dtype=bool)
+        for k, p in enumerate(parts):
+            if key in p:
+                m = p.get(f"_{key}")
+                mask[bounds[k] : bounds[k + 1]] = True if m is None else m
+        out[f"_{key}"] = mask
+    return out
+
+
+__all__ = [
+    "ShardedRetractionVectorEnv",
+    "concat_infos",
+    "make_vector_env",
+    "shard_sizes",
+]

@@ -1,0 +1,141 @@
+"""The sharded vector env (batched vector envs in worker processes) and its info merging."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import dissect_env  # noqa: F401
+from agents.scripted import ScriptedConfig, ScriptedRetraction
+from dissect_env.envs.sharded import ShardedRetractionVectorEnv, concat_infos, shard_sizes
+from dissect_env.envs.tissue_pool import TissuePool
+from dissect_env.envs.vector import SB3VecEnv, TissueRetractionVectorEnv
+
+
+def _split(obs, infos, i):
+    o = {k: v[i] for k, v in obs.items()}
+    info = {k: v[i] for k, v in infos.items() if not k.startswith("_") and not isinstance(v, dict)}
+    return o, info
+
+
+@pytest.fixture(scope="module")
+def pool():
+    return TissuePool(4, seed=0)
+
+
+def test_shard_sizes_cover_the_sub_envs_evenly():
+    assert shard_sizes(10, 3) == [4, 3, 3]
+    assert shard_sizes(8, 8) == [1] * 8
+    for n, k in ((1024, 7), (5, 2), (33, 4)):
+        sizes = shard_sizes(n, k)
+        assert sum(sizes) == n and max(sizes) - min(sizes) <= 1
+
+
+def test_concat_infos_places_values_and_masks_by_sub_env():
+    a = {
+        "x": np.array([1.0, 2.0]),
+        "_x": np.array([True, True]),
+        "final_obs": np.array([None, {"o": 1}], dtype=object),
+        "_final_obs": np.array([False, True]),
+        "terms": {"r": np.array([0.5, 0.0]), "_r": np.array([True, False])},
+        "_terms": np.array([True, True]),
+    }
+    b = {"x": np.array([3.0]), "_x": np.array([True]), "only_b": np.array([[7, 8]])}
+    out = concat_infos([a, b], [2, 1])
+    np.testing.assert_array_equal(out["x"], [1.0, 2.0, 3.0])
+    np.testing.assert_array_equal(out["_x"], [True, True, True])
+    assert out["final_obs"][1] == {"o": 1} and out["final_obs"][2] is None
+    np.testing.assert_array_equal(out["_final_obs"], [False, True, False])
+    np.testing.assert_array_equal(out["terms"]["r"], [0.5, 0.0, 0.0])
+    np.testing.assert_array_equal(out["terms"]["_r"], [True, False, False])
+    np.testing.assert_array_equal(out["_terms"], [True, True, False])
+    np.testing.assert_array_equal(out["only_b"], [[0, 0], [0, 0], [7, 8]])
+    np.testing.assert_array_equal(out["_only_b"], [False, False, True])
+
+
+def test_sharded_env_runs_the_episodes_of_the_unsharded_env(pool):
+    """Four sub-envs in two worker processes step through the same grasps, solves,
+    autoresets and rewards as the same four in one process (same pool, same seed)."""
+    kwargs = dict(max_episode_steps=12, tissue_pool=pool)
+    one = TissueRetractionVectorEnv(4, **kwargs)
+    sharded = gym.make_vec("TissueRetraction-v0", num_envs=4, shards=2, **kwargs)
+    assert isinstance(sharded, ShardedRetractionVectorEnv) and sharded.sizes == [2, 2]
+    try:
+        (oa, ia), (ob, ib) = one.reset(seed=3), sharded.reset(seed=3)
+        for k in oa:
+            np.testing.assert_array_equal(oa[k], ob[k])
+        np.testing.assert_array_equal(ia["young"], ib["young"])
+        policies = [ScriptedRetraction(ScriptedConfig(source="oracle")) for _ in range(4)]
+        for i, p in enumerate(policies):
+            p.reset(*_split(oa, ia, i))
+        last = [_split(oa, ia, i)[1] for i in range(4)]
+        grasped = ended = 0
+        for _ in range(26):
+            acts = np.stack([p.act(_split(oa, ia, i)[0], last[i]) for i, p in enumerate(policies)])
+            oa, ra, ta, tra, ia = one.step(acts)
+            ob, rb, tb, trb, ib = sharded.step(acts)
+            np.testing.assert_array_equal(ta, tb)
+            np.testing.assert_array_equal(tra, trb)
+            np.testing.assert_allclose(ra, rb, rtol=1e-6, atol=1e-9)
+            for k in oa:
+                np.testing.assert_allclose(oa[k], ob[k], atol=1e-6)
+            assert set(ia) == set(ib)
+            for key in ("_final_obs", "is_grasping", "_attached"):
+                if key in ia:
+                    np.testing.assert_array_equal(ia[key], ib[key])
+            for i in range(4):
+                oi, ii = _split(oa, ia, i)
+                if ta[i] or tra[i]:
+                    policies[i].reset(oi, ii)
+                    for k in oi:
+                        np.testing.assert_allclose(
+                            ia["final_obs"][i][k], ib["final_obs"][i][k], atol=1e-6
+                        )
+                last[i] = ii
+            grasped += int(ia["is_grasping"].sum())
+            ended += int((ta | tra).sum())
+        assert grasped >= 8 and ended >= 2
+        stats = sharded.stats()
+        assert len(stats) == 2 and all(s["solve_seconds"] > 0 for s in stats)
+    finally:
+        sharded.close()
+
+
+def test_sharded_reset_by_mask_and_sb3_adapter(pool):
+    venv = ShardedRetractionVectorEnv(3, 2, max_episode_steps=2, num_points=8, tissue_pool=pool)
+    try:
+        obs, _ = venv.reset(seed=0)
+        mask = np.array([False, False, True])
+        obs2, infos = venv.reset(seed=[None, None, 9], options={"reset_mask": mask})
+        for k in obs:
+            np.testing.assert_array_equal(obs2[k][:2], obs[k][:2])
+        np.testing.assert_array_equal(infos["_young"], mask)
+        with pytest.raises(ValueError, match="reset_mask"):
+            venv.reset(options={"reset_mask": np.zeros(3, dtype=bool)})
+        with pytest.raises(ValueError, match="actions"):
+            venv.step(np.zeros((2, 4), dtype=np.float32))
+        sb3 = SB3VecEnv(venv)
+        sb3.reset()
+        dones_seen = 0
+        for _ in range(3):
+            sb3.step_async(np.zeros((3, 4), dtype=np.float32))
+            _, _, dones, out = sb3.step_wait()
+            for i in np.flatnonzero(dones):
+                assert "terminal_observation" in out[i] and out[i]["TimeLimit.truncated"]
+                dones_seen += 1
+        assert dones_seen == 3  # every sub-env truncated at its second step
+    finally:
+        venv.close()
+
+
+def test_sharded_env_errors_name_the_argument_or_the_shard():
+    with pytest.raises(ValueError, match="shards"):
+        gym.make_vec("TissueRetraction-v0", num_envs=2, shards=0)
+    with pytest.raises(ValueError, match="shards"):
+        ShardedRetractionVectorEnv(2, 3)
+    assert isinstance(
+        gym.make_vec("TissueRetraction-v0", num_envs=2, shards=1), TissueRetractionVectorEnv
+    )
+    with pytest.raises(RuntimeError, match="shard 0"):
+        ShardedRetractionVectorEnv(2, 2, max_episode_steps=-1)
