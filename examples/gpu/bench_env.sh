@@ -4,12 +4,16 @@
 # them from the cache instead of compiling them side by side.
 source "$(dirname "$0")/common.sh"
 T0=$(date +%s)
-step() { if [ $(( $(date +%s) - T0 )) -lt ${STEP_LIMIT:-400} ]; then timeout "$@"; else echo "skipped (no time left): $*"; fi; }
-bench() { python3 examples/bench_env.py --vector --device cuda "$@" 2>&1 | grep -v "^Module" | tail -8; }
+# bench SECONDS ARGS...: bench_env.py on CUDA within SECONDS, if the call still has time left.
+bench() {
+  local limit=$1; shift
+  if [ $(( $(date +%s) - T0 )) -ge ${STEP_LIMIT:-400} ]; then echo "skipped (no time left): $*"; return; fi
+  timeout $limit python3 examples/bench_env.py --vector --device ${DEV} "$@" 2>&1 | grep -v "^Module" | tail -8
+}
 log "compile the CUDA kernels"
-step 120 bench --num-envs 4 --steps 2 --tissue-pool 4 | tail -2
+bench 120 --num-envs 4 --steps 2 --tissue-pool 4 | tail -2
 log "vector env on CUDA, ${SHARDS:-14} shards"
-step 240 bench --num-envs ${NUM_ENVS:-1024} --shards ${SHARDS:-14} --steps ${STEPS:-20} --tissue-pool 256 --pool-workers 15 | tee "$OUT/bench_env_sharded_cuda.txt"
+bench 240 --num-envs ${NUM_ENVS:-1024} --shards ${SHARDS:-14} --steps ${STEPS:-30} --tissue-pool ${POOL:-256} --pool-workers ${POOL_WORKERS:-15} | tee "$OUT/bench_env_sharded_cuda.txt"
 log "vector env on CUDA, one process"
-step 150 bench --num-envs 256 --steps 10 --tissue-pool 256 --pool-workers 15 | tee "$OUT/bench_env_cuda.txt"
+bench 150 --num-envs ${ONE_ENVS:-256} --steps ${STEPS_ONE:-10} --tissue-pool ${POOL:-256} --pool-workers ${POOL_WORKERS:-15} | tee "$OUT/bench_env_cuda.txt"
 log done
