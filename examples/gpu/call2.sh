@@ -1,19 +1,20 @@
 #!/usr/bin/env bash
 # Call 2: install Warp (CUDA second half + warp-clang for CPU kernels), start the detached
-# data/training pipeline, then CPU == CUDA tests and the GPU benchmarks while it generates data.
+# data/training pipeline (PIPELINE=0: not), then CPU == CUDA tests and the GPU benchmarks.
 # PIPE_MINUTES: minutes from now by which training must end (the pipeline evaluates after).
-# BENCH=all (default) runs every benchmark; BENCH=env only the vector env (the others were
-# measured on 2026-12-14, see the README), leaving the CPUs to the data generation; BENCH=none
-# none of them.
+# BENCH=all (default) runs every benchmark; BENCH=env only the vector env (bench_env.sh; the
+# others were measured on 2026-12-14, see the README); BENCH=none none of them.
 source "$(dirname "$0")/common.sh"
 python3 .warp-b/install.py || exit 1
 python3 -c "import lzma, shutil; shutil.copyfileobj(lzma.open('.warp-c/warp-clang.so.xz'), open('/tmp/warp/site/warp/bin/warp-clang.so', 'wb'))" || exit 1
 [ -d .wheels-b ] && python3 -m pip install -q --no-deps --no-index --no-compile --target /tmp/pylib .wheels-b/*.whl
 python3 -c "import warp as wp; wp.init(); print('warp', wp.__version__, 'cpu', wp.is_cpu_available(), wp.get_cuda_devices())"
 rm -rf /tmp/proj && mkdir -p /tmp/proj && cp -r banet dissect_env robots agents examples tests pyproject.toml /tmp/proj/
-export PIPE_DEADLINE=$(( $(date +%s) + 60 * ${PIPE_MINUTES:-19} ))
-(cd /tmp/proj && GEN_WORKERS=${GEN_WORKERS:-13} setsid nohup bash examples/gpu/pipeline.sh > /tmp/pipeline.log 2>&1 < /dev/null &)
-log "pipeline started, training ends by $(date -d @$PIPE_DEADLINE +%T)"
+if [ "${PIPELINE:-1}" != 0 ]; then
+  export PIPE_DEADLINE=$(( $(date +%s) + 60 * ${PIPE_MINUTES:-19} ))
+  (cd /tmp/proj && GEN_WORKERS=${GEN_WORKERS:-13} setsid nohup bash examples/gpu/pipeline.sh > /tmp/pipeline.log 2>&1 < /dev/null &)
+  log "pipeline started, training ends by $(date -d @$PIPE_DEADLINE +%T)"
+fi
 T0=$(date +%s)
 # Runs a benchmark only while the call has time left (the call must end within its 10 minutes).
 step() { if [ $(( $(date +%s) - T0 )) -lt ${STEP_LIMIT:-520} ]; then timeout "$@"; else echo "skipped (no time left): $*"; fi; }
@@ -22,8 +23,7 @@ if [ "${BENCH:-all}" = none ]; then
   exit 0
 fi
 if [ "${BENCH:-all}" = env ]; then
-  log "vector env on CUDA"
-  step 400 python3 examples/bench_env.py --vector --num-envs 256 --device cuda --steps 20 --tissue-pool 256 --pool-workers 8 2>&1 | grep -v "^Module" | tail -14 | tee "$OUT/bench_env_cuda.txt"
+  bash "$(dirname "$0")/bench_env.sh"
   source "$(dirname "$0")/collect.sh"
   exit 0
 fi
@@ -35,13 +35,13 @@ log "BA-Net network latency (CUDA, with host-device copies)"
 step 60 python3 examples/bench_banet.py --device cuda --configs w8x2 --paths eager fp32 fp16 bf16 --repeats 50 --warmup 10 2>&1 | tee "$OUT/bench_banet_cuda.txt"
 log "prediction end to end on CUDA"
 step 40 python3 -m banet.cli bench --random-weights --device cuda --repeats 50 2>&1 | tail -6 | tee -a "$OUT/bench_banet_cuda.txt"
-log "vector env on CUDA"
-step 240 python3 examples/bench_env.py --vector --num-envs 256 --device cuda --steps 20 --tissue-pool 256 --pool-workers 8 2>&1 | grep -v "^Module" | tail -14 | tee -a "$OUT/bench_misc_cuda.txt"
 log "BA-Net training throughput"
 step 40 python3 examples/bench_banet.py --device cuda --mode train --batch 32 --configs w8x2 --paths bf16 fp32 --repeats 5 --warmup 2 2>&1 | tee -a "$OUT/bench_banet_cuda.txt"
 log "sensing, IK and voxelization on CUDA"
 step 40 python3 examples/bench_sensing.py --device cuda --repeats 50 2>&1 | grep -v "^Module" | tail -12 | tee -a "$OUT/bench_misc_cuda.txt"
 step 30 python3 examples/bench_ik.py --device cuda --backend dh --threads 0 --seconds 1 2>&1 | tail -16 | tee -a "$OUT/bench_misc_cuda.txt"
 step 30 python3 examples/bench_voxelize.py --device cuda 2>&1 | grep -v "^Module" | tail -14 | tee -a "$OUT/bench_misc_cuda.txt"
+# bench_env.sh starts a benchmark only while this call can still end within its 10 minutes.
+STEP_LIMIT=$(( 410 - $(date +%s) + T0 )) bash "$(dirname "$0")/bench_env.sh"
 source "$(dirname "$0")/collect.sh"
 log done
