@@ -1,5 +1,8 @@
 """The ``banet`` command line: ``banet train`` (other subcommands register the same way).
 
+``banet generate --batch-size N`` solves N samples together (default 256 on CUDA, where one
+small tissue per solve leaves the GPU idle; 1 on CPU).
+
 Each subcommand is a pair of functions in `SUBCOMMANDS`: one adds its arguments to a subparser,
 the other runs it with the parsed arguments and returns the exit status.
 """
@@ -187,12 +190,23 @@ def _add_generate(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
     p.add_argument("--shard-size", type=int, default=32, help="samples per shard file")
+    p.add_argument(
+        "--batch-size",
+        type=int,
+        default=None,
+        metavar="N",
+        help="attempts whose nonlinear solves run together in one batched solve on --device "
+        "(workers set up and finish the samples); 1: every sample in its own worker. On cpu "
+        "the samples do not depend on it (default: 256 with --device cuda, 1 on cpu)",
+    )
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
 
 def _run_generate(args: argparse.Namespace) -> int:
     from banet.generate import format_summary, generate
 
+    if args.batch_size is not None and args.batch_size < 1:
+        raise ValueError(f"--batch-size must be an integer >= 1, got {args.batch_size}")
     summary = generate(
         args.out,
         args.num_samples,
@@ -201,6 +215,7 @@ def _run_generate(args: argparse.Namespace) -> int:
         device=args.device,
         workers=args.workers,
         progress=not args.no_progress,
+        batch_size=args.batch_size,
     )
     print(format_summary(summary))
     return 0

@@ -5,6 +5,13 @@ do not depend on the number of workers or on interruptions: attempts are consume
 failed ones are counted and dropped, and each shard holds the next `shard_size` good samples.
 A shard is written (atomically) and then listed in the manifest; a restarted run skips the
 listed shards and continues at the next attempt, so nothing is lost or duplicated.
+
+Two paths compute the attempts. Per sample (`batch_size=1`, the CPU default): each worker runs
+`make_sample`. Batched (`batch_size > 1`, the CUDA default 256): for a window of consecutive
+attempts the workers run the setups (`setup_grasp`, its linear probe on CPU), this process runs
+all their nonlinear solves in one `BatchSolver` call on `device` (one small tissue per process
+cannot keep a GPU busy), and the workers finish the samples; the windows overlap. On CPU both
+paths give the same bytes.
 """
 
 from __future__ import annotations
@@ -14,14 +21,32 @@ import os
 import time
 from collections import deque
 from collections.abc import Iterator
+from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from banet.samples import SampleConfig, SampleFailed, make_sample, sample_rng
+from banet.samples import (
+    GraspSetup,
+    SampleConfig,
+    SampleFailed,
+    finish_sample,
+    grasp_result,
+    make_sample,
+    sample_rng,
+    setup_grasp,
+    solve_grasps,
+)
 from banet.shards import Manifest, ShardInfo, ShardReader, file_sha256, write_shard
+from dissect_env.sim import SolveResult
 from dissect_env.tissue.mesh import boundary_faces
+
+CUDA_BATCH_SIZE = 256
+"""Attempts per batched solve when `generate` runs on CUDA and no batch size is given."""
+
+Outcome = tuple[int, "dict | None", str]
+"""(attempt, sample or None when dropped, why it was dropped or "")."""
 
 
 @dataclass(frozen=True)
@@ -72,6 +97,141 @@ def _attempts(
             yield window.popleft().get()
 
 
+def default_batch_size(device: str) -> int:
+    """Batch size `generate` uses when none is given: one BatchSolver of `CUDA_BATCH_SIZE`
+    tissues keeps a GPU busy; on CPU the per-sample path (1) is as fast and simpler."""
+    return CUDA_BATCH_SIZE if device == "cuda" else 1
+
+
+def check_batch_size(batch_size) -> int:
+    """`batch_size` as an int, or ValueError naming it when it is not an integer >= 1."""
+    if isinstance(batch_size, bool) or not isinstance(batch_size, (int, np.integer)):
+        raise ValueError(f"batch_size: expected an integer >= 1, got {batch_size!r}")
+    if batch_size < 1:
+        raise ValueError(f"batch_size: expected an integer >= 1, got {batch_size}")
+    return int(batch_size)
+
+
+@dataclass(frozen=True)
+class _Ready:
+    """A result known already, with the `get` of a pool's AsyncResult (inline runs and
+    attempts dropped before their solve)."""
+
+    value: object
+
+    def get(self) -> object:
+        return self.value
+
+
+class _Inline:
+    """Runs each task at once in this process, with `Pool.apply_async`'s signature (workers=1)."""
+
+    def apply_async(self, fn, args: tuple) -> _Ready:
+        return _Ready(fn(*args))
+
+
+@contextmanager
+def _task_pool(workers: int):
+    """A spawn pool of `workers` processes, or `_Inline` for one worker."""
+    if workers <= 1:
+        with nullcontext(_Inline()) as inline:
+            yield inline
+        return
+    with mp.get_context("spawn").Pool(workers) as pool:  # Warp and torch do not survive fork
+        yield pool
+
+
+def _setup_attempt(args: tuple[SampleConfig, int, int]) -> tuple[int, GraspSetup | None, str]:
+    """Phase (a) of one attempt, on CPU (the compliance probe is one cheap linear solve)."""
+    config, seed, attempt = args
+    try:
+        return attempt, setup_grasp(config, sample_rng(seed, attempt), "cpu"), ""
+    except SampleFailed as exc:
+        return attempt, None, str(exc)
+
+
+def _finish_attempt(args: tuple[SampleConfig, int, GraspSetup, SolveResult]) -> Outcome:
+    """Phase (c) of one solved attempt: the sample, or None when its solve failed."""
+    config, attempt, setup, result = args
+    try:
+        return attempt, finish_sample(config, grasp_result(setup, result), setup.rng), ""
+    except SampleFailed as exc:
+        return attempt, None, str(exc)
+
+
+def _submit_setups(pool, config: SampleConfig, seed: int, first: int, size: int) -> list:
+    """Start phase (a) of attempts first .. first + size - 1; their handles, in order."""
+    return [
+        pool.apply_async(_setup_attempt, ((config, seed, a),)) for a in range(first, first + size)
+    ]
+
+
+def _solve_window(
+    config: SampleConfig, window: list[tuple[int, GraspSetup | None, str]], device: str
+) -> list[SolveResult | None]:
+    """Phase (b) of a window: one batched solve of its set-up attempts (None for dropped)."""
+    solved = iter(solve_grasps(config, [s for _, s, _ in window if s is not None], device))
+    return [None if s is None else next(solved) for _, s, _ in window]
+
+
+def _submit_finishes(
+    pool,
+    config: SampleConfig,
+    window: list[tuple[int, GraspSetup | None, str]],
+    results: list[SolveResult | None],
+) -> list:
+    """Start phase (c) of a solved window; handles of its outcomes, in attempt order."""
+    return [
+        _Ready((a, None, why))
+        if setup is None
+        else pool.apply_async(_finish_attempt, ((config, a, setup, res),))
+        for (a, setup, why), res in zip(window, results, strict=True)
+    ]
+
+
+def _batched_attempts(
+    config: SampleConfig, seed: int, start: int, device: str, workers: int, batch_size: int
+) -> Iterator[Outcome]:
+    """Results of attempts start, start + 1, ... in order, solved `batch_size` at a time.
+
+    While this process writes out window k - 1 and solves window k, the pool finishes window
+    k - 1 and sets up window k + 1: at most about two windows are in flight (memory stays
+    bounded), and a window goes out before the next one is solved, so a run that stops after
+    it wastes no solve.
+    """
+    with _task_pool(workers) as pool:
+        first = start
+        setups = _submit_setups(pool, config, seed, first, batch_size)
+        finishing: list = []
+        while True:
+            window = [h.get() for h in setups]
+            first += batch_size
+            setups = _submit_setups(pool, config, seed, first, batch_size)
+            for handle in finishing:
+                yield handle.get()
+            results = _solve_window(config, window, device)
+            finishing = _submit_finishes(pool, config, window, results)
+
+
+def _outcomes(
+    config: SampleConfig,
+    seed: int,
+    start: int,
+    device: str,
+    workers: int,
+    batch_size: int,
+    remaining: int,
+) -> Iterator[Outcome]:
+    """The attempts from `start` on, in order: batched when `batch_size` > 1 (windows of at
+    most `remaining` attempts, the samples still to make), else per sample.
+
+    (`generate` iterates over it directly, so leaving the loop closes it and its pool.)"""
+    if batch_size > 1:
+        window = min(batch_size, remaining)
+        return _batched_attempts(config, seed, start, device, workers, window)
+    return _attempts(config, seed, start, device, workers)
+
+
 def generate(
     out: str | os.PathLike,
     num_samples: int,
@@ -81,8 +241,15 @@ def generate(
     device: str = "cpu",
     workers: int = 1,
     progress: bool = True,
+    batch_size: int | None = None,
 ) -> GenerateSummary:
-    """Create (or resume) a dataset of `num_samples` samples under `out`."""
+    """Create (or resume) a dataset of `num_samples` samples under `out`.
+
+    `batch_size`: attempts per batched nonlinear solve (fewer when fewer samples remain);
+    1 is the per-sample path, None the device's default (`default_batch_size`). On CPU the
+    samples are the same bytes whatever it is; on CUDA the batched path runs the compliance
+    probe on CPU, so its samples may differ from the per-sample path's by rounding.
+    """
     if num_samples < 1:
         raise ValueError(f"num_samples: expected at least 1, got {num_samples}")
     if shard_size < 1:
@@ -91,6 +258,7 @@ def generate(
         raise ValueError(f"workers: expected at least 1, got {workers}")
     if device not in ("cpu", "cuda"):
         raise ValueError(f"device: expected 'cpu' or 'cuda', got {device!r}")
+    batch_size = check_batch_size(default_batch_size(device) if batch_size is None else batch_size)
     config = SampleConfig() if config is None else config
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -110,7 +278,9 @@ def generate(
             desc="generate",
             disable=not progress,
         )
-        for attempt, sample, _ in _attempts(config, seed, first, device, workers):
+        for attempt, sample, _ in _outcomes(
+            config, seed, first, device, workers, batch_size, num_samples - manifest.count
+        ):
             if sample is None:
                 dropped += 1
                 bar.set_postfix(dropped=manifest.dropped + dropped)

@@ -26,17 +26,32 @@ collapse (StVK's stress vanishes under strong compression): 50-75 % of the solve
 end with inverted tets. Neo-Hookean reaches the paper's displacements with valid elements (the
 barrier variant solved 69 of 72 samples of seed 1 where the stable Neo-Hookean without the log
 term solved 54), so training data uses it.
+
+Phases: `make_sample` is `setup_grasp` (everything up to the force, incl. the compliance
+probe), `solve_grasp` (the nonlinear solve) and `grasp_result` + `finish_sample` (view, voxels,
+labels). `banet generate` runs them separately so that one `solve_grasps` (a BatchSolver) covers
+many samples on a GPU; the sample's generator travels in `GraspSetup.rng`, so the draws and the
+sample are the same either way.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
 from banet.grid import GridSpec
 from banet.voxelize import label_grid, voxelize
-from dissect_env.sim import Material, StaticSolver, force_grasp, select_grasp_nodes
+from dissect_env.sim import (
+    BatchSolver,
+    BoundaryConditions,
+    Material,
+    SolveResult,
+    StaticSolver,
+    force_grasp,
+    select_grasp_nodes,
+)
 from dissect_env.tissue import (
     ATTACHMENT_BOUNDS,
     VISIBLE_BOUNDS,
@@ -132,19 +147,29 @@ class SimulatedGrasp:
     stats: dict
 
 
-def simulate_grasp(
-    config: SampleConfig, rng: np.random.Generator, device: str = "cpu"
-) -> SimulatedGrasp:
-    """Tissue, attachments, material, grasp and the force-driven static solve."""
-    mesh = generate_tissue(config.tissue, rng)
-    frac = float(rng.uniform(*config.attached_fraction))
-    side = mesh.bottom_nodes() if config.attachment_side == "bottom" else None
-    attached = sample_region(mesh, frac, rng, bounds=ATTACHMENT_BOUNDS, within=side)
-    material = Material(
-        young=float(rng.uniform(*config.young)),
-        poisson=float(rng.uniform(*config.poisson)),
-        model=config.model,
-    )
+@dataclass(frozen=True)
+class GraspSetup:
+    """A sample up to its nonlinear solve (phase a): what the solve needs and what comes after.
+
+    `rng` is the sample's generator in the state the setup left it, so that the finish phase
+    (`finish_sample`) draws what the one-call path draws, in whatever process it runs.
+    """
+
+    mesh: TetMesh
+    attached: np.ndarray
+    material: Material
+    grasp_center: int
+    grasped: np.ndarray
+    force: np.ndarray
+    """(3,) float64 total grasp force, newtons."""
+    bcs: BoundaryConditions
+    rng: np.random.Generator
+
+
+def _pick_grasp(
+    config: SampleConfig, mesh: TetMesh, attached: np.ndarray, rng: np.random.Generator
+) -> tuple[int, np.ndarray]:
+    """The grasp centre (a surface node far enough from the attachments) and grasped nodes."""
     x = mesh.nodes.astype(np.float64)
     d_att = np.linalg.norm(x[mesh.surface_nodes][:, None] - x[attached][None], axis=2).min(1)
     free = mesh.surface_nodes[d_att >= config.min_attached_distance]
@@ -156,18 +181,79 @@ def simulate_grasp(
     grasped = grasped[~attached[grasped]]
     if grasped.size < config.min_grasped_nodes:
         raise SampleFailed(f"only {grasped.size} nodes within the grasp radius")
-    direction = _cone_direction(mesh.vertex_normals()[center], config.force_cone, rng)
-    fixed = np.flatnonzero(attached)
+    return center, grasped
+
+
+def _compliance(
+    mesh: TetMesh,
+    material: Material,
+    fixed: np.ndarray,
+    grasped: np.ndarray,
+    center: int,
+    direction: np.ndarray,
+    device: str,
+) -> float:
+    """Grasp-centre displacement per newton along `direction` of the linear-elastic tissue."""
     linear = Material(material.young, material.poisson, model="linear")
     probe = 1e-6 * material.young * direction  # small enough for any mesh to stay valid
     unit = StaticSolver(mesh, linear, device=device).solve(force_grasp(mesh, fixed, grasped, probe))
     compliance = float(np.linalg.norm(unit.displacement[center])) / float(np.linalg.norm(probe))
     if not (unit.converged and compliance > 0):
         raise SampleFailed("linear compliance solve failed")
+    return compliance
+
+
+def setup_grasp(config: SampleConfig, rng: np.random.Generator, device: str = "cpu") -> GraspSetup:
+    """Phase (a): tissue, attachments, material, grasp, direction, the linear compliance probe
+    and the force magnitude drawn from it (raises SampleFailed to drop the sample)."""
+    mesh = generate_tissue(config.tissue, rng)
+    frac = float(rng.uniform(*config.attached_fraction))
+    side = mesh.bottom_nodes() if config.attachment_side == "bottom" else None
+    attached = sample_region(mesh, frac, rng, bounds=ATTACHMENT_BOUNDS, within=side)
+    material = Material(
+        young=float(rng.uniform(*config.young)),
+        poisson=float(rng.uniform(*config.poisson)),
+        model=config.model,
+    )
+    center, grasped = _pick_grasp(config, mesh, attached, rng)
+    direction = _cone_direction(mesh.vertex_normals()[center], config.force_cone, rng)
+    fixed = np.flatnonzero(attached)
+    compliance = _compliance(mesh, material, fixed, grasped, center, direction, device)
     total = float(rng.uniform(*config.target_displacement)) / compliance * direction
-    res = StaticSolver(
-        mesh, material, device=device, max_iterations=config.max_newton_iterations
-    ).solve(force_grasp(mesh, fixed, grasped, total))
+    bcs = force_grasp(mesh, fixed, grasped, total)
+    return GraspSetup(mesh, attached, material, center, grasped, total, bcs, rng)
+
+
+def newton_overrides(config: SampleConfig) -> dict:
+    """Solver option overrides of the nonlinear grasp solve (shared by the single and batched
+    paths, so that both solve the same problem)."""
+    return {"max_iterations": config.max_newton_iterations}
+
+
+def solve_grasp(config: SampleConfig, setup: GraspSetup, device: str = "cpu") -> SolveResult:
+    """Phase (b), one tissue: the nonlinear force-driven static solve."""
+    solver = StaticSolver(setup.mesh, setup.material, device=device, **newton_overrides(config))
+    return solver.solve(setup.bcs)
+
+
+def solve_grasps(
+    config: SampleConfig, setups: Sequence[GraspSetup], device: str = "cpu"
+) -> list[SolveResult]:
+    """Phase (b), many tissues in one `BatchSolver` call (on CPU each result equals
+    `solve_grasp`'s); one SolveResult per setup, in order."""
+    if not setups:
+        return []
+    solver = BatchSolver(
+        [s.mesh for s in setups],
+        [s.material for s in setups],
+        device=device,
+        **newton_overrides(config),
+    )
+    return solver.solve([s.bcs for s in setups])
+
+
+def grasp_result(setup: GraspSetup, res: SolveResult) -> SimulatedGrasp:
+    """The SimulatedGrasp of a solved setup (raises SampleFailed when the solve failed)."""
     stats = {
         "converged": bool(res.converged),
         "newton_iterations": int(res.newton_iterations),
@@ -177,26 +263,34 @@ def simulate_grasp(
     if not res.converged:
         raise SampleFailed(f"static solve did not converge: {stats}")
     return SimulatedGrasp(
-        mesh,
-        attached,
-        material,
-        center,
-        grasped,
-        total.astype(np.float32),
+        setup.mesh,
+        setup.attached,
+        setup.material,
+        setup.grasp_center,
+        setup.grasped,
+        setup.force.astype(np.float32),
         np.asarray(res.displacement, np.float32),
         stats,
     )
 
 
-def make_sample(
+def simulate_grasp(
+    config: SampleConfig, rng: np.random.Generator, device: str = "cpu"
+) -> SimulatedGrasp:
+    """Tissue, attachments, material, grasp and the force-driven static solve."""
+    setup = setup_grasp(config, rng, device)
+    return grasp_result(setup, solve_grasp(config, setup, device))
+
+
+def finish_sample(
     config: SampleConfig,
+    sim: SimulatedGrasp,
     rng: np.random.Generator,
-    device: str = "cpu",
     grid: GridSpec | None = None,
 ) -> dict[str, np.ndarray]:
-    """A full sample as the arrays a shard stores (raises SampleFailed to drop it)."""
+    """Phase (c): visible region, shown displacement, voxel grids and labels, as the arrays a
+    shard stores; `rng` continues the stream `simulate_grasp` / `setup_grasp` used."""
     grid = GridSpec() if grid is None else grid
-    sim = simulate_grasp(config, rng, device)
     mesh = sim.mesh
     deformed = mesh.nodes + sim.displacement
     vis_frac = float(rng.uniform(*config.visible_fraction))
@@ -224,3 +318,13 @@ def make_sample(
         "input": grid_input.astype(np.float16),
         "label": label_grid(mesh, sim.attached, grid)[None],
     }
+
+
+def make_sample(
+    config: SampleConfig,
+    rng: np.random.Generator,
+    device: str = "cpu",
+    grid: GridSpec | None = None,
+) -> dict[str, np.ndarray]:
+    """A full sample as the arrays a shard stores (raises SampleFailed to drop it)."""
+    return finish_sample(config, simulate_grasp(config, rng, device), rng, grid)
