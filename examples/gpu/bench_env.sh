@@ -11,7 +11,7 @@ bench() {
   timeout $limit python3 examples/bench_env.py --vector --device ${DEV} "$@" 2>&1 | grep -v "^Module" | tail -8
 }
 log "compile the CUDA kernels"
-bench 120 --num-envs 4 --steps 2 --tissue-pool 4 | tail -2
+bench 120 --num-envs 4 --steps 15 --tissue-pool 4 | head -3
 log "vector env on CUDA, ${SHARDS:-14} shards"
 bench 240 --num-envs ${NUM_ENVS:-1024} --shards ${SHARDS:-14} --steps ${STEPS:-30} --tissue-pool ${POOL:-256} --pool-workers ${POOL_WORKERS:-15} | tee "$OUT/bench_env_sharded_cuda.txt"
 log "vector env on CUDA, one process"
