@@ -3,14 +3,15 @@
 # the training and test sets, a one-cycle schedule sized to the time left, training, evaluation.
 # Reads PIPE_DEADLINE (unix time by which training must end) and GEN_WORKERS; writes /tmp/pipe/
 # (logs, state) and $RUN (checkpoints); collect.sh copies what matters to $OUT in each call.
-# TRAIN_ARGS (for example "--lr 1e-2") are passed on to `banet train`.
+# TRAIN_ARGS (for example "--lr 1e-2") are passed on to `banet train`, GEN_ARGS (for example
+# "--device cuda --batch-size 256") to the training set's `banet generate`.
 source "$(dirname "$0")/common.sh"
 P=${PIPE:-/tmp/pipe}
 mkdir -p $P
 state() { echo "$(date +%T) $*" >> $P/state; }
 state "training set"
 python3 -m banet.cli generate --num-samples ${NUM_TRAIN:-5000} --out $DATA/train --seed 1 \
-  --workers ${GEN_WORKERS:-13} --no-progress > $P/generate_train.txt 2>&1 || { state "failed: training set"; exit 1; }
+  --workers ${GEN_WORKERS:-13} --no-progress ${GEN_ARGS:-} > $P/generate_train.txt 2>&1 || { state "failed: training set"; exit 1; }
 # NUM_TEST=0: no test set and no evaluation here (the same seed gives the same test set on a CPU
 # machine, where `banet evaluate` can run instead; this leaves the GPU time to training).
 if [ "${NUM_TEST:-380}" != 0 ]; then
