@@ -9,9 +9,22 @@ source "$(dirname "$0")/common.sh"
 P=${PIPE:-/tmp/pipe}
 mkdir -p $P
 state() { echo "$(date +%T) $*" >> $P/state; }
-state "training set"
-python3 -m banet.cli generate --num-samples ${NUM_TRAIN:-5000} --out $DATA/train --seed 1 \
-  --workers ${GEN_WORKERS:-13} --no-progress ${GEN_ARGS:-} > $P/generate_train.txt 2>&1 || { state "failed: training set"; exit 1; }
+# train_set DIR [ARGS]: the training set (seed 1) into DIR.
+train_set() {
+  local dir=$1; shift
+  python3 -m banet.cli generate --num-samples ${NUM_TRAIN:-5000} --out $dir --seed 1 \
+    --workers ${GEN_WORKERS:-13} --no-progress "$@" > $P/generate_train.txt 2>&1
+}
+state "training set ${GEN_ARGS:-}"
+if ! train_set $DATA/train ${GEN_ARGS:-}; then
+  # A GEN_ARGS path that fails (say the batched CUDA one) falls back to the per-sample path, in
+  # a fresh folder: its samples differ by rounding, so they must not resume the other's shards.
+  [ -n "${GEN_ARGS:-}" ] || { state "failed: training set"; exit 1; }
+  cp $P/generate_train.txt $P/generate_train_failed.txt
+  state "training set ${GEN_ARGS} failed; per-sample"
+  rm -rf $DATA/train
+  train_set $DATA/train || { state "failed: training set"; exit 1; }
+fi
 # NUM_TEST=0: no test set and no evaluation here (the same seed gives the same test set on a CPU
 # machine, where `banet evaluate` can run instead; this leaves the GPU time to training).
 if [ "${NUM_TEST:-380}" != 0 ]; then
