@@ -106,17 +106,24 @@ def test_batched_in_process_equals_per_sample(per_sample, tmp_path):
     _assert_same_dataset(tmp_path, per_sample)
 
 
-def test_batched_resume_after_interruption(per_sample, tmp_path, monkeypatch):
-    real = gen.write_shard
+def _interrupt_once(monkeypatch, name: str, call: int):
+    """Replace `banet.generate.<name>` by a copy whose `call`-th call raises
+    KeyboardInterrupt (a killed run); returns the original."""
+    real = getattr(gen, name)
     calls = {"n": 0}
 
-    def dies_on_second(*args, **kwargs):
+    def dies(*args, **kwargs):
         calls["n"] += 1
-        if calls["n"] == 2:
-            raise KeyboardInterrupt  # killed while the second shard is being written
+        if calls["n"] == call:
+            raise KeyboardInterrupt
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(gen, "write_shard", dies_on_second)
+    monkeypatch.setattr(gen, name, dies)
+    return real
+
+
+def test_batched_resume_after_interruption(per_sample, tmp_path, monkeypatch):
+    real = _interrupt_once(monkeypatch, "write_shard", 2)  # killed writing the second shard
     with pytest.raises(KeyboardInterrupt):
         _run(tmp_path, batch_size=4, workers=2)
     assert Manifest.load(tmp_path).count == SHARD
@@ -127,17 +134,8 @@ def test_batched_resume_after_interruption(per_sample, tmp_path, monkeypatch):
 
 
 def test_interrupted_solve_resumes(per_sample, tmp_path, monkeypatch):
-    real = gen.solve_grasps
-    calls = {"n": 0}
-
-    def dies_in_fourth_window(*args, **kwargs):
-        calls["n"] += 1
-        if calls["n"] == 4:
-            # windows 0-2 are out: window k goes out before the solve of window k + 1
-            raise KeyboardInterrupt
-        return real(*args, **kwargs)
-
-    monkeypatch.setattr(gen, "solve_grasps", dies_in_fourth_window)
+    # windows 0-2 are out: window k goes out before the solve of window k + 1
+    real = _interrupt_once(monkeypatch, "solve_grasps", 4)
     with pytest.raises(KeyboardInterrupt):
         _run(tmp_path, batch_size=2, workers=1)
     assert Manifest.load(tmp_path).count == SHARD
