@@ -209,3 +209,53 @@ class RandomPolicy:
 
     def act(self, obs: dict, info: dict | None = None) -> np.ndarray:
         return self.rng.uniform(self.low, self.high).astype(np.float32)
+
+
+def sub_env(obs: dict, infos: dict, i: int) -> tuple[dict, dict]:
+    """Sub-env `i`'s observation and info out of a vector env's batched ones (its top-level
+    info entries; the nested ones such as "final_info" are left out)."""
+    o = {k: v[i] for k, v in obs.items()}
+    info = {k: v[i] for k, v in infos.items() if not k.startswith("_") and not isinstance(v, dict)}
+    return o, info
+
+
+class ScriptedVectorPolicy:
+    """One `ScriptedRetraction` per sub-env of a vector env with "SameStep" autoreset.
+
+        policy = ScriptedVectorPolicy(venv.num_envs, ScriptedConfig(source="oracle"))
+        obs, infos = venv.reset(seed=0)
+        policy.reset(obs, infos)
+        for _ in range(steps):
+            obs, rewards, terms, truncs, infos = venv.step(policy.act(obs))
+            policy.observe(obs, terms, truncs, infos)
+
+    A sub-env that ended is re-planned from the observation and info of its next episode (what
+    a SameStep vector env returns in the ending step).
+    """
+
+    def __init__(self, num_envs: int, config: ScriptedConfig | None = None):
+        if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
+            raise ValueError(f"num_envs: expected an int >= 1, got {num_envs!r}")
+        self.policies = [ScriptedRetraction(config) for _ in range(num_envs)]
+        self.last: list[dict] = [{} for _ in range(num_envs)]
+
+    def reset(self, obs: dict, infos: dict) -> None:
+        """Plan every sub-env's retraction after a reset of the vector env."""
+        for i, p in enumerate(self.policies):
+            o, info = sub_env(obs, infos, i)
+            p.reset(o, info)
+            self.last[i] = info
+
+    def act(self, obs: dict) -> np.ndarray:
+        """(num_envs, 4) actions for the current observations."""
+        return np.stack(
+            [p.act(sub_env(obs, {}, i)[0], self.last[i]) for i, p in enumerate(self.policies)]
+        )
+
+    def observe(self, obs: dict, terms: np.ndarray, truncs: np.ndarray, infos: dict) -> None:
+        """Take a step's outcome: keep each sub-env's info, re-plan those that ended."""
+        for i, p in enumerate(self.policies):
+            o, info = sub_env(obs, infos, i)
+            if terms[i] or truncs[i]:
+                p.reset(o, info)
+            self.last[i] = info

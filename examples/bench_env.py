@@ -90,21 +90,13 @@ def bench_single(args) -> None:
 def _drive(venv, n: int, steps: int, seed: int, warm: int = 3, on_warm=None) -> dict:
     """Steps `venv` with one scripted (oracle) policy per sub-env for `warm` + `steps` vector
     steps; times the step calls and the whole loop after the first `warm`."""
-    from agents.scripted import ScriptedConfig, ScriptedRetraction
+    from agents.scripted import ScriptedConfig, ScriptedVectorPolicy
 
-    policies = [ScriptedRetraction(ScriptedConfig(source="oracle")) for _ in range(n)]
-
-    def split(obs, infos, i):
-        return {k: v[i] for k, v in obs.items()}, {
-            k: v[i] for k, v in infos.items() if not k.startswith("_") and not isinstance(v, dict)
-        }
-
+    policy = ScriptedVectorPolicy(n, ScriptedConfig(source="oracle"))
     t0 = time.perf_counter()
     obs, infos = venv.reset(seed=seed)
     reset_seconds = time.perf_counter() - t0
-    for i, p in enumerate(policies):
-        p.reset(*split(obs, infos, i))
-    last = [split(obs, infos, i)[1] for i in range(n)]
+    policy.reset(obs, infos)
     done_steps = grasped = 0
     start = None
     step_seconds = 0.0
@@ -114,20 +106,13 @@ def _drive(venv, n: int, steps: int, seed: int, warm: int = 3, on_warm=None) -> 
             step_seconds = 0.0
             if on_warm is not None:
                 on_warm()
-        actions = np.stack(
-            [p.act(split(obs, infos, i)[0], last[i]) for i, p in enumerate(policies)]
-        )
+        actions = policy.act(obs)
         t0 = time.perf_counter()
         obs, _, term, trunc, infos = venv.step(actions)
         step_seconds += time.perf_counter() - t0
-        for i in range(n):
-            o_i, info_i = split(obs, infos, i)
-            if term[i] or trunc[i]:
-                policies[i].reset(o_i, info_i)
-            last[i] = info_i
-            if k >= warm:
-                grasped += bool(info_i.get("is_grasping", False))
+        policy.observe(obs, term, trunc, infos)
         if k >= warm:
+            grasped += int(np.sum(infos.get("is_grasping", 0)))
             done_steps += n
     return {
         "steps": done_steps,

@@ -58,3 +58,11 @@ def test_banet_source_needs_the_wrapper_info():
     info = dict(info, banet_probabilities=np.zeros(env.mesh.num_nodes, np.float32))
     plan = ScriptedRetraction(ScriptedConfig(source="auto")).reset(obs, info)
     assert plan.estimated.any()  # falls back to the most likely nodes
+
+
+def test_vector_policy_rejects_a_bad_num_envs():
+    from agents.scripted import ScriptedVectorPolicy
+
+    for bad in (0, -1, 2.0, True):
+        with pytest.raises(ValueError, match="num_envs"):
+            ScriptedVectorPolicy(bad)

@@ -7,16 +7,10 @@ import numpy as np
 import pytest
 
 import dissect_env  # noqa: F401
-from agents.scripted import ScriptedConfig, ScriptedRetraction
+from agents.scripted import ScriptedConfig, ScriptedVectorPolicy
 from dissect_env.envs.sharded import ShardedRetractionVectorEnv, concat_infos, shard_sizes
 from dissect_env.envs.tissue_pool import TissuePool
 from dissect_env.envs.vector import SB3VecEnv, TissueRetractionVectorEnv
-
-
-def _split(obs, infos, i):
-    o = {k: v[i] for k, v in obs.items()}
-    info = {k: v[i] for k, v in infos.items() if not k.startswith("_") and not isinstance(v, dict)}
-    return o, info
 
 
 @pytest.fixture(scope="module")
@@ -66,13 +60,11 @@ def test_sharded_env_runs_the_episodes_of_the_unsharded_env(pool):
         for k in oa:
             np.testing.assert_array_equal(oa[k], ob[k])
         np.testing.assert_array_equal(ia["young"], ib["young"])
-        policies = [ScriptedRetraction(ScriptedConfig(source="oracle")) for _ in range(4)]
-        for i, p in enumerate(policies):
-            p.reset(*_split(oa, ia, i))
-        last = [_split(oa, ia, i)[1] for i in range(4)]
+        policy = ScriptedVectorPolicy(4, ScriptedConfig(source="oracle"))
+        policy.reset(oa, ia)
         grasped = ended = 0
         for _ in range(26):
-            acts = np.stack([p.act(_split(oa, ia, i)[0], last[i]) for i, p in enumerate(policies)])
+            acts = policy.act(oa)
             oa, ra, ta, tra, ia = one.step(acts)
             ob, rb, tb, trb, ib = sharded.step(acts)
             np.testing.assert_array_equal(ta, tb)
@@ -84,15 +76,12 @@ def test_sharded_env_runs_the_episodes_of_the_unsharded_env(pool):
             for key in ("_final_obs", "is_grasping", "_attached"):
                 if key in ia:
                     np.testing.assert_array_equal(ia[key], ib[key])
-            for i in range(4):
-                oi, ii = _split(oa, ia, i)
-                if ta[i] or tra[i]:
-                    policies[i].reset(oi, ii)
-                    for k in oi:
-                        np.testing.assert_allclose(
-                            ia["final_obs"][i][k], ib["final_obs"][i][k], atol=1e-6
-                        )
-                last[i] = ii
+            for i in np.flatnonzero(ta | tra):
+                for k in oa:
+                    np.testing.assert_allclose(
+                        ia["final_obs"][i][k], ib["final_obs"][i][k], atol=1e-6
+                    )
+            policy.observe(oa, ta, tra, ia)
             grasped += int(ia["is_grasping"].sum())
             ended += int((ta | tra).sum())
         assert grasped >= 8 and ended >= 2

@@ -7,15 +7,9 @@ import numpy as np
 import pytest
 
 import dissect_env  # noqa: F401
-from agents.scripted import ScriptedConfig, ScriptedRetraction
+from agents.scripted import ScriptedConfig, ScriptedRetraction, ScriptedVectorPolicy
 from dissect_env.envs import TissueRetractionEnv
 from dissect_env.envs.vector import SB3VecEnv, TissueRetractionVectorEnv
-
-
-def _split(obs, infos, i):
-    o = {k: v[i] for k, v in obs.items()}
-    info = {k: v[i] for k, v in infos.items() if not k.startswith("_") and not isinstance(v, dict)}
-    return o, info
 
 
 def test_make_vec_gives_the_batched_env():
@@ -34,17 +28,15 @@ def test_sub_env_reproduces_the_single_env_with_batched_solves():
     single = TissueRetractionEnv()
     obs, infos = venv.reset(seed=10)
     o1, i1 = single.reset(seed=11)
-    policies = [ScriptedRetraction(ScriptedConfig(source="oracle")) for _ in range(3)]
-    for i in range(2):
-        policies[i].reset(*_split(obs, infos, i))
-    policies[2].reset(o1, i1)
-    last = [_split(obs, infos, i)[1] for i in range(2)]
+    policy = ScriptedVectorPolicy(2, ScriptedConfig(source="oracle"))
+    policy.reset(obs, infos)
+    alone = ScriptedRetraction(ScriptedConfig(source="oracle"))
+    alone.reset(o1, i1)
     solved = 0
     for _ in range(25):
-        actions = np.stack([policies[i].act(_split(obs, infos, i)[0], last[i]) for i in range(2)])
-        obs, rew, term, trunc, infos = venv.step(actions)
-        o1, r1, t1, _tr1, i1 = single.step(policies[2].act(o1, i1))
-        last = [_split(obs, infos, i)[1] for i in range(2)]
+        obs, rew, term, trunc, infos = venv.step(policy.act(obs))
+        o1, r1, t1, _tr1, i1 = single.step(alone.act(o1, i1))
+        policy.observe(obs, term, trunc, infos)
         if term[1] or trunc[1]:
             assert t1 == term[1] and infos["final_info"]["exposure"][1] == i1["exposure"]
             break
@@ -118,19 +110,13 @@ def test_batched_sensing_matches_the_per_env_path(pool):
     kwargs = dict(max_episode_steps=12, tissue_pool=pool)  # some episodes end on their own
     venvs = [TissueRetractionVectorEnv(3, batch_sensing=b, **kwargs) for b in (True, False)]
     outs = [v.reset(seed=3) for v in venvs]
-    policies = [
-        [ScriptedRetraction(ScriptedConfig(source="oracle")) for _ in range(3)] for _ in "ab"
-    ]
-    for ps, (obs, infos) in zip(policies, outs, strict=True):
-        for i, p in enumerate(ps):
-            p.reset(*_split(obs, infos, i))
-    lasts = [[_split(*o, i)[1] for i in range(3)] for o in outs]
+    policies = [ScriptedVectorPolicy(3, ScriptedConfig(source="oracle")) for _ in "ab"]
+    for p, (obs, infos) in zip(policies, outs, strict=True):
+        p.reset(obs, infos)
     rng = np.random.default_rng(0)
     grasped = resets = 0
     for step in range(30):
-        acts = np.stack(
-            [p.act(_split(*outs[0], i)[0], lasts[0][i]) for i, p in enumerate(policies[0])]
-        )
+        acts = policies[0].act(outs[0][0])
         if step % 7 == 6:  # some random moves and jaw toggles too
             acts[0] = rng.uniform(-1, 1, 4)
         results = [v.step(acts) for v in venvs]
@@ -151,11 +137,7 @@ def test_batched_sensing_matches_the_per_env_path(pool):
         resets += int((ta | tra).sum())
         for j, (o, _r, te, tr, inf) in enumerate(results):
             outs[j] = (o, inf)
-            for i in range(3):
-                oi, ii = _split(o, inf, i)
-                if te[i] or tr[i]:
-                    policies[j][i].reset(oi, ii)
-                lasts[j][i] = ii
+            policies[j].observe(o, te, tr, inf)
     assert grasped >= 5 and resets >= 2
 
 
@@ -231,28 +213,23 @@ def test_pooled_sub_env_matches_the_single_pooled_env_across_autoresets(pool):
     single = PooledRetractionEnv(pool, max_episode_steps=10)
     obs, infos = venv.reset(seed=10)
     o1, i1 = single.reset(seed=11)
-    policies = [ScriptedRetraction(ScriptedConfig(source="oracle")) for _ in range(3)]
-    for i in range(2):
-        policies[i].reset(*_split(obs, infos, i))
-    policies[2].reset(o1, i1)
-    last = [_split(obs, infos, i)[1] for i in range(2)]
+    policy = ScriptedVectorPolicy(2, ScriptedConfig(source="oracle"))
+    policy.reset(obs, infos)
+    alone = ScriptedRetraction(ScriptedConfig(source="oracle"))
+    alone.reset(o1, i1)
     solved = ends = 0
     for _ in range(24):
-        actions = np.stack([policies[i].act(_split(obs, infos, i)[0], last[i]) for i in range(2)])
-        obs, rew, term, trunc, infos = venv.step(actions)
-        o1, r1, t1, tr1, i1 = single.step(policies[2].act(o1, i1))
+        obs, rew, term, trunc, infos = venv.step(policy.act(obs))
+        o1, r1, t1, tr1, i1 = single.step(alone.act(o1, i1))
         assert rew[1] == pytest.approx(r1, rel=1e-6, abs=1e-9)
         assert (term[1], trunc[1]) == (t1, tr1)
         solved += i1["is_grasping"]
-        for i in range(2):
-            if term[i] or trunc[i]:
-                policies[i].reset(*_split(obs, infos, i))
+        policy.observe(obs, term, trunc, infos)
         if t1 or tr1:
             ends += 1
             o1, i1 = single.reset()
-            policies[2].reset(o1, i1)
+            alone.reset(o1, i1)
             assert infos["source"][1] == i1["source"]
-        last = [_split(obs, infos, i)[1] for i in range(2)]
         for k in o1:
             np.testing.assert_allclose(obs[k][1], o1[k], atol=1e-6)
     assert solved >= 3 and ends >= 1
