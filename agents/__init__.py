@@ -3,6 +3,7 @@
 `DigitalTwin` (agents.twin) simulates the current tissue with estimated boundary conditions;
 `ReplanningTestBench` (agents.testbench) tests candidate plans on it before the robot moves;
 `GraspPlanner` (agents.grasp_planner) chooses where to grasp; `ScriptedRetraction`
-(agents.scripted) is the scripted retraction policy. Import them from their modules (this
+(agents.scripted) is the scripted retraction policy (`ScriptedVectorPolicy`: one per sub-env
+of a vector env). Import them from their modules (this
 package imports nothing heavy on its own).
 """
