@@ -194,10 +194,10 @@ def _batched_attempts(
 ) -> Iterator[Outcome]:
     """Results of attempts start, start + 1, ... in order, solved `batch_size` at a time.
 
-    While this process writes out window k - 1 and solves window k, the pool finishes window
-    k - 1 and sets up window k + 1: at most about two windows are in flight (memory stays
-    bounded), and a window goes out before the next one is solved, so a run that stops after
-    it wastes no solve.
+    While this process solves window k (on the GPU), the pool sets up window k + 1 and
+    finishes window k - 1 (views, voxels), which goes out after that solve: at most about
+    three windows are in flight (memory stays bounded); a run that stops wastes at most the
+    one solve ahead.
     """
     with _task_pool(workers) as pool:
         first = start
@@ -207,9 +207,9 @@ def _batched_attempts(
             window = [h.get() for h in setups]
             first += batch_size
             setups = _submit_setups(pool, config, seed, first, batch_size)
+            results = _solve_window(config, window, device)
             for handle in finishing:
                 yield handle.get()
-            results = _solve_window(config, window, device)
             finishing = _submit_finishes(pool, config, window, results)
 
 

@@ -134,8 +134,8 @@ def test_batched_resume_after_interruption(per_sample, tmp_path, monkeypatch):
 
 
 def test_interrupted_solve_resumes(per_sample, tmp_path, monkeypatch):
-    # windows 0-2 are out: window k goes out before the solve of window k + 1
-    real = _interrupt_once(monkeypatch, "solve_grasps", 4)
+    # windows 0-2 are out: window k goes out after the solve of window k + 1
+    real = _interrupt_once(monkeypatch, "solve_grasps", 5)
     with pytest.raises(KeyboardInterrupt):
         _run(tmp_path, batch_size=2, workers=1)
     assert Manifest.load(tmp_path).count == SHARD

@@ -126,5 +126,84 @@ def test_sharded_env_errors_name_the_argument_or_the_shard():
     assert isinstance(
         gym.make_vec("TissueRetraction-v0", num_envs=2, shards=1), TissueRetractionVectorEnv
     )
-    with pytest.raises(RuntimeError, match="shard 0"):
+    with pytest.raises(ValueError, match="max_episode_steps"):  # checked before spawning
         ShardedRetractionVectorEnv(2, 2, max_episode_steps=-1)
+
+
+def test_next_step_autoreset_when_every_sub_env_ends_together():
+    """NextStep: a step in which all sub-envs reset steps none (it used to index an empty list)."""
+    venv = TissueRetractionVectorEnv(2, autoreset_mode="NextStep", max_episode_steps=1)
+    venv.reset(seed=0)
+    zeros = np.zeros((2, 4), dtype=np.float32)
+    _, _, _, trunc, _ = venv.step(zeros)
+    assert trunc.all()
+    _, rewards, _, trunc, infos = venv.step(zeros)  # every sub-env resets here
+    assert not trunc.any() and (rewards == 0).all() and infos["_young"].all()
+    _, _, _, trunc, _ = venv.step(zeros)
+    assert trunc.all()
+
+
+def test_disabled_autoreset_is_checked_before_any_shard_steps(pool):
+    venv = ShardedRetractionVectorEnv(
+        4, 2, autoreset_mode="Disabled", max_episode_steps=2, num_points=8, tissue_pool=pool
+    )
+    try:
+        venv.reset(seed=0)
+        zeros = np.zeros((4, 4), dtype=np.float32)
+        venv.step(zeros)
+        _, _, _, trunc, infos = venv.step(zeros)
+        assert trunc.all() and infos["step"].tolist() == [2] * 4
+        with pytest.raises(RuntimeError, match="reset_mask"):
+            venv.step(zeros)
+        venv.reset(options={"reset_mask": np.array([True, True, False, False])})
+        with pytest.raises(RuntimeError, match="reset_mask"):
+            venv.step(zeros)  # sub-envs 2-3 still ended: nothing stepped
+        venv.reset(options={"reset_mask": np.array([False, False, True, True])})
+        _, _, _, trunc, infos = venv.step(zeros)
+        assert not trunc.any() and infos["step"].tolist() == [1] * 4  # all in step
+    finally:
+        venv.close()
+
+
+def test_a_failed_exchange_marks_the_env_broken_and_close_still_ends_it(pool, monkeypatch):
+    venv = ShardedRetractionVectorEnv(2, 2, num_points=8, tissue_pool=pool)
+    venv.reset(seed=0)
+    real = venv._receive
+
+    def interrupted(shards):
+        raise KeyboardInterrupt  # e.g. Ctrl-C while the answers are on their way
+
+    monkeypatch.setattr(venv, "_receive", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        venv.step(np.zeros((2, 4), dtype=np.float32))
+    monkeypatch.setattr(venv, "_receive", real)
+    with pytest.raises(RuntimeError, match="failed earlier"):
+        venv.stats()  # would otherwise read the step's answers
+    venv.close()  # skips the unread answers
+    assert not any(p.is_alive() for p in venv._procs)
+    other = ShardedRetractionVectorEnv(2, 2, num_points=8, tissue_pool=pool)
+    try:
+        other.reset(seed=0)
+        other._procs[1].kill()
+        other._procs[1].join()
+        with pytest.raises(RuntimeError, match="shard 1"):
+            other.step(np.zeros((2, 4), dtype=np.float32))
+    finally:
+        other.close()
+
+
+def test_pool_meshed_from_the_overridden_tissue_config(pool):
+    import dataclasses
+
+    from dissect_env.envs import default_config
+
+    tc = dataclasses.replace(default_config().tissue_config, radius=(0.03, 0.035))
+    venv = ShardedRetractionVectorEnv(2, 2, tissue_pool=1, tissue_config=tc, num_points=8)
+    try:
+        venv.reset(seed=0)
+    finally:
+        venv.close()
+    with pytest.raises(ValueError, match="tissue_pool"):
+        ShardedRetractionVectorEnv(2, 2, tissue_pool=1, tissue="phantom")
+    with pytest.raises(ValueError, match="unknown config fields"):
+        ShardedRetractionVectorEnv(2, 2, not_a_field=1)

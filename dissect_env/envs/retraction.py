@@ -126,6 +126,22 @@ def default_config() -> TissueRetractionConfig:
     return TissueRetractionConfig()
 
 
+def make_config(
+    config: TissueRetractionConfig | None = None, **overrides
+) -> TissueRetractionConfig:
+    """`config` (default `default_config()`) with keyword overrides of its fields (checked)."""
+    config = default_config() if config is None else config
+    if not isinstance(config, TissueRetractionConfig):
+        raise ValueError(f"config: expected a TissueRetractionConfig, got {type(config).__name__}")
+    if overrides:
+        names = {f.name for f in dataclasses.fields(TissueRetractionConfig)}
+        unknown = sorted(set(overrides) - names)
+        if unknown:
+            raise ValueError(f"overrides: unknown config fields {unknown}")
+        config = dataclasses.replace(config, **overrides)
+    return config
+
+
 @dataclass
 class _Pending:
     """A step between its robot/grasp update and its FEM solve (see TissueSceneEnv)."""
@@ -251,17 +267,7 @@ class TissueRetractionEnv(TissueSceneEnv):
         render_mode: str | None = None,
         **overrides,
     ):
-        config = default_config() if config is None else config
-        if not isinstance(config, TissueRetractionConfig):
-            raise ValueError(
-                f"config: expected a TissueRetractionConfig, got {type(config).__name__}"
-            )
-        if overrides:
-            names = {f.name for f in dataclasses.fields(TissueRetractionConfig)}
-            unknown = sorted(set(overrides) - names)
-            if unknown:
-                raise ValueError(f"overrides: unknown config fields {unknown}")
-            config = dataclasses.replace(config, **overrides)
+        config = make_config(config, **overrides)
         super().__init__(config, render_mode)
         self.config: TissueRetractionConfig = config
         self.action_space = spaces.Box(-1.0, 1.0, shape=(4,), dtype=np.float32)

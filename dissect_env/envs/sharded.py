@@ -22,16 +22,21 @@ workers: ``envs`` is not available here; `stats()` returns each shard's timing c
 from __future__ import annotations
 
 import contextlib
+import inspect
 import multiprocessing
 import os
+import signal
+import time
 import traceback
 from typing import Any
 
 import numpy as np
-from gymnasium.vector import VectorEnv
+from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from dissect_env.envs.vector import parse_reset
+from dissect_env.envs.retraction import make_config
+from dissect_env.envs.tissue_pool import TissuePool
+from dissect_env.envs.vector import TissueRetractionVectorEnv, _check_pool_args, parse_reset
 
 # Counters of `TissueRetractionVectorEnv` that `stats()` reports per shard.
 _STATS = (
@@ -44,13 +49,13 @@ _STATS = (
     "pool_seconds",
 )
 _THREAD_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
+# How long `close` waits for the workers (all together) before it terminates them.
+_CLOSE_SECONDS = 20.0
 
 
 def make_vector_env(num_envs: int = 1, shards: int = 1, **kwargs) -> VectorEnv:
     """The vector entry point of TissueRetraction-v0: one batched vector env (``shards=1``)
     or `shards` of them in worker processes."""
-    from dissect_env.envs.vector import TissueRetractionVectorEnv
-
     if isinstance(shards, bool) or not isinstance(shards, int | np.integer) or shards < 1:
         raise ValueError(f"shards: expected an int >= 1, got {shards!r}")
     if shards == 1:
@@ -66,10 +71,12 @@ def shard_sizes(num_envs: int, shards: int) -> list[int]:
 
 def _worker(conn, num_envs: int, kwargs: dict) -> None:
     """A shard: builds its vector env, then answers commands until "close"."""
+    # Ctrl-C reaches the whole process group: the parent decides what happens to the workers.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
         import torch
 
-        torch.set_num_threads(1)
+        torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1") or 1))
         from dissect_env.envs.vector import TissueRetractionVectorEnv
 
         venv = TissueRetractionVectorEnv(num_envs, **kwargs)
@@ -94,7 +101,7 @@ def _worker(conn, num_envs: int, kwargs: dict) -> None:
                 out = venv.render()
             elif cmd == "close":
                 venv.close()
-                conn.send(("ok", None))
+                conn.send(("closed", None))
                 break
             else:
                 raise ValueError(f"unknown command {cmd!r}")
@@ -106,10 +113,11 @@ def _worker(conn, num_envs: int, kwargs: dict) -> None:
 
 @contextlib.contextmanager
 def _single_threaded_children():
-    """Spawned workers start with one BLAS/OpenMP thread each (they inherit the environment
-    at start; many shards with a thread per core each would oversubscribe the CPU)."""
+    """Spawned workers start with one BLAS/OpenMP thread each unless the caller chose a number
+    (they inherit the environment at start; many shards with a thread per core each would
+    oversubscribe the CPU)."""
     saved = {k: os.environ.get(k) for k in _THREAD_VARS}
-    os.environ.update({k: "1" for k in _THREAD_VARS})
+    os.environ.update({k: "1" for k, v in saved.items() if v is None})
     try:
         yield
     finally:
@@ -134,21 +142,30 @@ class ShardedRetractionVectorEnv(VectorEnv):
     """
 
     def __init__(self, num_envs: int, shards: int, tissue_pool=None, **kwargs):
-        if not (isinstance(num_envs, int) and num_envs >= 1):
+        if not (isinstance(num_envs, int | np.integer) and num_envs >= 1):
             raise ValueError(f"num_envs: expected an int >= 1, got {num_envs!r}")
-        if isinstance(shards, bool) or not isinstance(shards, int) or not 2 <= shards <= num_envs:
+        if (
+            isinstance(shards, bool)
+            or not isinstance(shards, int | np.integer)
+            or not 2 <= shards <= num_envs
+        ):
             raise ValueError(f"shards: expected an int in [2, num_envs={num_envs}], got {shards!r}")
+        num_envs, shards = int(num_envs), int(shards)
         self._closed_workers = True
+        self._broken: str | None = None
+        own = set(inspect.signature(TissueRetractionVectorEnv.__init__).parameters)
+        overrides = {k: v for k, v in kwargs.items() if k not in own}
+        config = make_config(kwargs.get("config"), **overrides)  # checked here, before spawning
+        mode = AutoresetMode(kwargs.get("autoreset_mode", AutoresetMode.SAME_STEP))
         if isinstance(tissue_pool, int | np.integer) and not isinstance(tissue_pool, bool):
-            from dissect_env.envs.tissue_pool import TissuePool
-            from dissect_env.envs.vector import _check_pool_args
-
             seed = kwargs.pop("tissue_pool_seed", 0)
             workers = kwargs.pop("tissue_pool_workers", 0)
             _check_pool_args(tissue_pool, seed, workers)
-            config = kwargs.get("config")
-            tissue_config = None if config is None else config.tissue_config
-            tissue_pool = TissuePool(int(tissue_pool), seed, tissue_config, workers)
+            if config.tissue != "random":
+                raise ValueError(
+                    f"tissue_pool: only for tissue='random', got tissue={config.tissue!r}"
+                )
+            tissue_pool = TissuePool(int(tissue_pool), seed, config.tissue_config, workers)
         if tissue_pool is not None:
             kwargs["tissue_pool"] = tissue_pool
         self.num_envs = num_envs
@@ -166,7 +183,7 @@ class ShardedRetractionVectorEnv(VectorEnv):
                 self._procs.append(proc)
         self._closed_workers = False
         try:
-            first = self._gather()[0]
+            first = self._receive(range(shards))[0]
         except BaseException:
             self._stop_workers()
             raise
@@ -177,12 +194,36 @@ class ShardedRetractionVectorEnv(VectorEnv):
         self.action_space = batch_space(single_act, num_envs)
         self.metadata = dict(metadata)
         self.render_mode = kwargs.get("render_mode")
+        self._mode = mode
         self._obs: dict | None = None
+        self._ended = np.zeros(num_envs, dtype=bool)
 
     # ------------------------------------------------------------------ plumbing
-    def _gather(self, shards: list[int] | None = None) -> list:
-        """The answers of `shards` (default all), raising the first worker error."""
-        shards = range(len(self._conns)) if shards is None else shards
+    def _exchange(self, commands: dict[int, tuple]) -> dict[int, Any]:
+        """Send `commands` ({shard: (command, data)}) and collect their answers.
+
+        Any failure part-way (a worker error, a dead worker, an interrupt) leaves the shards
+        out of step with each other and with the answers still in the pipes, so the env is
+        marked broken: later calls raise, and `close` still ends the workers.
+        """
+        if self._broken is not None:
+            raise RuntimeError(f"a shard failed earlier ({self._broken}); close this env")
+        if self._closed_workers:
+            raise RuntimeError("the env is closed")
+        try:
+            for k, command in commands.items():
+                try:
+                    self._conns[k].send(command)
+                except OSError as exc:  # a worker that died (killed, out of memory)
+                    ended = f"{self._name(k)}: the worker process ended ({exc})"
+                    raise RuntimeError(ended) from exc
+            return dict(zip(commands, self._receive(list(commands)), strict=True))
+        except BaseException as exc:
+            self._broken = f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
+            raise
+
+    def _receive(self, shards) -> list:
+        """The answers of `shards`, raising the first worker error (all are read first)."""
         answers, error = [], None
         for k in shards:
             try:
@@ -190,14 +231,20 @@ class ShardedRetractionVectorEnv(VectorEnv):
             except EOFError:
                 status, value = "error", "the worker process ended"
             if status != "ok" and error is None:
-                error = f"shard {k} (sub-envs {self._bounds[k]}-{self._bounds[k + 1] - 1}): {value}"
+                error = f"{self._name(k)}: {value}"
             answers.append(value)
         if error is not None:
             raise RuntimeError(error)
         return answers
 
+    def _name(self, k: int) -> str:
+        return f"shard {k} (sub-envs {self._bounds[k]}-{self._bounds[k + 1] - 1})"
+
     def _slice(self, k: int) -> slice:
         return slice(self._bounds[k], self._bounds[k + 1])
+
+    def _all(self, command: str, data=None) -> list:
+        return list(self._exchange({k: (command, data) for k in range(len(self._conns))}).values())
 
     # ------------------------------------------------------------------ gym API
     def reset(self, *, seed: int | list[int | None] | None = None, options: dict | None = None):
@@ -206,27 +253,27 @@ class ShardedRetractionVectorEnv(VectorEnv):
         mask, seeds = parse_reset(self.num_envs, seed, options.pop("reset_mask", None))
         if self._obs is None and mask is not None and not mask.all():
             raise ValueError("options['reset_mask']: the first reset must reset every sub-env")
-        asked = []
-        for k, conn in enumerate(self._conns):
+        commands = {}
+        for k in range(len(self._conns)):
             s = self._slice(k)
             opts = dict(options)
             if mask is not None:
                 if not mask[s].any():
                     continue
                 opts["reset_mask"] = mask[s]
-            conn.send(("reset", (seeds[s], opts)))
-            asked.append(k)
-        answers = dict(zip(asked, self._gather(asked), strict=True))
+            commands[k] = ("reset", (seeds[s], opts))
+        answers = self._exchange(commands)
         obs_parts, info_parts = [], []
         for k in range(len(self._conns)):
             if k in answers:
                 obs_k, info_k = answers[k]
-            else:
+            else:  # not reset: the observation of its last step or reset
                 obs_k = {key: v[self._slice(k)] for key, v in self._obs.items()}
                 info_k = {}
             obs_parts.append(obs_k)
             info_parts.append(info_k)
         self._obs = _concat_obs(obs_parts)
+        self._ended[slice(None) if mask is None else mask] = False
         return _copy(self._obs), concat_infos(info_parts, self.sizes)
 
     def step(self, actions):
@@ -238,45 +285,51 @@ class ShardedRetractionVectorEnv(VectorEnv):
                 f"actions: expected shape ({self.num_envs}, "
                 f"{', '.join(map(str, self.single_action_space.shape))}), got {actions.shape}"
             )
-        for k, conn in enumerate(self._conns):
-            conn.send(("step", actions[self._slice(k)]))
-        parts = self._gather()
+        if self._mode == AutoresetMode.DISABLED and self._ended.any():
+            raise RuntimeError(
+                "step: some sub-envs ended; reset them with options={'reset_mask': ...}"
+            )
+        answers = self._exchange(
+            {k: ("step", actions[self._slice(k)]) for k in range(len(self._conns))}
+        )
+        parts = [answers[k] for k in range(len(self._conns))]
         self._obs = _concat_obs([p[0] for p in parts])
         rewards = np.concatenate([p[1] for p in parts])
         terms = np.concatenate([p[2] for p in parts])
         truncs = np.concatenate([p[3] for p in parts])
         infos = concat_infos([p[4] for p in parts], self.sizes)
+        self._ended = terms | truncs
         return _copy(self._obs), rewards, terms, truncs, infos
 
     def stats(self) -> list[dict]:
         """Each shard's timing counters (those of `TissueRetractionVectorEnv`)."""
-        for conn in self._conns:
-            conn.send(("stats", None))
-        return self._gather()
+        return self._all("stats")
 
     def render(self):
         if self.render_mode != "rgb_array":
             return None
-        for conn in self._conns:
-            conn.send(("render", None))
-        return tuple(frame for part in self._gather() for frame in part)
+        return tuple(frame for part in self._all("render") for frame in part)
 
     def _stop_workers(self) -> None:
+        """Ask every worker to close (all at once), skip answers still owed, end stragglers."""
         if self._closed_workers:
             return
         self._closed_workers = True
         for conn in self._conns:
-            with contextlib.suppress(OSError, BrokenPipeError):
+            with contextlib.suppress(OSError):
                 conn.send(("close", None))
+        deadline = time.monotonic() + _CLOSE_SECONDS
         for conn in self._conns:
             with contextlib.suppress(OSError, EOFError):
-                if conn.poll(10.0):
-                    conn.recv()
+                while conn.poll(max(0.0, deadline - time.monotonic())):
+                    if conn.recv()[0] == "closed":
+                        break
             conn.close()
         for proc in self._procs:
-            proc.join(timeout=10.0)
+            proc.join(timeout=max(0.1, deadline - time.monotonic()))
             if proc.is_alive():
                 proc.terminate()
+                proc.join(timeout=1.0)
 
     def close_extras(self, **kwargs) -> None:
         self._stop_workers()

@@ -239,9 +239,11 @@ class TissueRetractionVectorEnv(VectorEnv):
                 "step: some sub-envs ended; reset them with options={'reset_mask': ...}"
             )
         idx = np.flatnonzero(stepping)
-        pending = self._begin(idx, actions)
-        results = self._solve_all(idx, pending)
-        finished = self._finish_all(idx, pending, results)
+        finished = []
+        if idx.size:  # (NextStep: every sub-env may be resetting in this step)
+            pending = self._begin(idx, actions)
+            results = self._solve_all(idx, pending)
+            finished = self._finish_all(idx, pending, results)
         for k, i in enumerate(idx):
             obs_i, r, te, tr, info_i = finished[k]
             rewards[i], terms[i], truncs[i] = r, te, tr
@@ -611,20 +613,28 @@ def _make_sb3_adapter(venv: VectorEnv):
         def close(self):
             self.venv.close()
 
-        def get_attr(self, attr_name, indices=None):
+        def _sub_envs(self) -> list:
             envs = getattr(self.venv, "envs", None)
-            if envs is None:
+            if envs is None:  # e.g. the sharded env: its sub-envs live in worker processes
                 raise AttributeError(f"{type(self.venv).__name__} exposes no sub-envs")
-            return [getattr(envs[i], attr_name) for i in self._get_indices(indices)]
+            return envs
+
+        def get_attr(self, attr_name, indices=None):
+            indices = self._get_indices(indices)
+            if attr_name == "render_mode":  # what SB3's VecEnv asks at construction
+                return [self.venv.render_mode for _ in indices]
+            envs = self._sub_envs()
+            return [getattr(envs[i], attr_name) for i in indices]
 
         def set_attr(self, attr_name, value, indices=None):
+            envs = self._sub_envs()
             for i in self._get_indices(indices):
-                setattr(self.venv.envs[i], attr_name, value)
+                setattr(envs[i], attr_name, value)
 
         def env_method(self, method_name, *args, indices=None, **kwargs):
+            envs = self._sub_envs()
             return [
-                getattr(self.venv.envs[i], method_name)(*args, **kwargs)
-                for i in self._get_indices(indices)
+                getattr(envs[i], method_name)(*args, **kwargs) for i in self._get_indices(indices)
             ]
 
         def env_is_wrapped(self, wrapper_class, indices=None):
