@@ -207,3 +207,22 @@ def test_pool_meshed_from_the_overridden_tissue_config(pool):
         ShardedRetractionVectorEnv(2, 2, tissue_pool=1, tissue="phantom")
     with pytest.raises(ValueError, match="unknown config fields"):
         ShardedRetractionVectorEnv(2, 2, not_a_field=1)
+
+
+def test_sb3_adapter_keeps_the_render_mode_of_an_env_without_local_sub_envs():
+    from types import SimpleNamespace
+
+    from gymnasium.vector import AutoresetMode
+
+    single = gym.make("TissueRetraction-v0", num_points=8).unwrapped
+    venv = SimpleNamespace(  # what the adapter reads of a sharded env
+        num_envs=2,
+        single_observation_space=single.observation_space,
+        single_action_space=single.action_space,
+        metadata={"autoreset_mode": AutoresetMode.SAME_STEP},
+        render_mode="rgb_array",
+    )
+    sb3 = SB3VecEnv(venv)
+    assert sb3.render_mode == "rgb_array"
+    with pytest.raises(AttributeError, match="exposes no sub-envs"):
+        sb3.env_method("reset")
