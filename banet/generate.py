@@ -262,7 +262,8 @@ def generate(
     config = SampleConfig() if config is None else config
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    manifest = _open_or_create(out, num_samples, seed, shard_size, config)
+    solver = solver_name(device, batch_size)
+    manifest = _open_or_create(out, num_samples, seed, shard_size, config, solver)
     start = time.perf_counter()
     new = 0
     pending: list[dict] = []
@@ -305,11 +306,29 @@ def generate(
     return GenerateSummary(manifest.count, manifest.dropped, seconds, new, disp, vis)
 
 
+def solver_name(device: str, batch_size: int) -> str:
+    """The manifest's `solver`: what decides a sample's bytes besides its seed and config."""
+    if device == "cpu":
+        return "cpu"
+    return f"{device}-batched" if batch_size > 1 else device
+
+
 def _open_or_create(
-    out: Path, num_samples: int, seed: int, shard_size: int, config: SampleConfig
+    out: Path,
+    num_samples: int,
+    seed: int,
+    shard_size: int,
+    config: SampleConfig,
+    solver: str = "cpu",
 ) -> Manifest:
     if (out / "manifest.json").exists():
         manifest = Manifest.load(out)
+        if manifest.solver != solver and manifest.shards:
+            raise ValueError(
+                f"out: {out} holds samples solved with {manifest.solver!r}, this run would use "
+                f"{solver!r} (their samples differ by rounding); resume with the same --device "
+                f"and batch size, or use another directory"
+            )
         if (
             manifest.seed != seed
             or manifest.shard_size != shard_size
@@ -325,12 +344,14 @@ def _open_or_create(
             if not path.is_file() or file_sha256(path) != info.sha256:
                 raise ValueError(f"out: shard {info.file} is missing or corrupt")
         manifest.num_samples = max(manifest.num_samples, num_samples)
+        manifest.solver = solver  # (the same, or nothing solved yet)
         return manifest
     manifest = Manifest(
         seed=seed,
         num_samples=num_samples,
         shard_size=shard_size,
         config=_jsonable(config.to_dict()),
+        solver=solver,
     )
     manifest.save(out)
     return manifest

@@ -50,6 +50,10 @@ class Manifest:
     config: dict
     schema_version: int = SCHEMA_VERSION
     shards: list[ShardInfo] = field(default_factory=list)
+    solver: str = "cpu"
+    """Where the solves ran: "cpu" (any batch size: the same bytes), "cuda" or "cuda-batched"
+    (their samples differ by rounding, so a dataset resumes only with the solver it began with).
+    Manifests written before this field was recorded read as "cpu"."""
 
     @property
     def count(self) -> int:

@@ -162,3 +162,23 @@ def test_cli_rejects_bad_batch_size(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "--batch-size must be an integer >= 1, got 0" in err
     assert not (tmp_path / "d").exists()
+
+
+def test_solver_is_recorded_and_a_resume_with_another_refused(tmp_path):
+    import json
+
+    assert gen.solver_name("cpu", 1) == gen.solver_name("cpu", 256) == "cpu"
+    assert gen.solver_name("cuda", 1) == "cuda"
+    assert gen.solver_name("cuda", 256) == "cuda-batched"
+    gen.generate(tmp_path, 1, seed=SEED, config=SMALL, shard_size=1, progress=False)
+    path = tmp_path / "manifest.json"
+    data = json.loads(path.read_text())
+    assert data["solver"] == "cpu"
+    data["solver"] = "cuda-batched"  # as if begun on a GPU machine
+    path.write_text(json.dumps(data))
+    with pytest.raises(ValueError, match="solved with 'cuda-batched'"):
+        gen.generate(tmp_path, 2, seed=SEED, config=SMALL, shard_size=1, progress=False)
+    del data["solver"]  # a manifest from before the field: read as "cpu", resumes on CPU
+    path.write_text(json.dumps(data))
+    summary = gen.generate(tmp_path, 2, seed=SEED, config=SMALL, shard_size=1, progress=False)
+    assert summary.count == 2 and Manifest.load(tmp_path).solver == "cpu"
