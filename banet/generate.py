@@ -21,6 +21,7 @@ import os
 import time
 from collections import deque
 from collections.abc import Iterator
+from concurrent.futures import Future, ProcessPoolExecutor
 from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass
 from pathlib import Path
@@ -86,8 +87,7 @@ def _attempts(
         while True:
             yield _attempt((config, seed, a, device))
             a += 1
-    ctx = mp.get_context("spawn")  # Warp and torch do not survive fork
-    with ctx.Pool(workers) as pool:
+    with _task_pool(workers) as pool:
         window: deque = deque()
         a = start
         while True:
@@ -130,15 +130,43 @@ class _Inline:
         return _Ready(fn(*args))
 
 
+class _SpawnPool:
+    """`workers` spawned processes (Warp and torch do not survive fork) with `Pool.apply_async`'s
+    signature. Built on ProcessPoolExecutor: a worker that dies (killed, out of memory) makes
+    `get` raise BrokenProcessPool, where a multiprocessing Pool would wait forever."""
+
+    def __init__(self, workers: int):
+        self._executor = ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"))
+
+    def apply_async(self, fn, args: tuple) -> _Pending:
+        return _Pending(self._executor.submit(fn, *args))
+
+    def shutdown(self) -> None:
+        self._executor.shutdown(wait=False, cancel_futures=True)
+
+
+@dataclass(frozen=True)
+class _Pending:
+    """A task running in a `_SpawnPool`, with AsyncResult's `get`."""
+
+    future: Future
+
+    def get(self) -> object:
+        return self.future.result()
+
+
 @contextmanager
 def _task_pool(workers: int):
-    """A spawn pool of `workers` processes, or `_Inline` for one worker."""
+    """A `_SpawnPool` of `workers` processes, or `_Inline` for one worker."""
     if workers <= 1:
         with nullcontext(_Inline()) as inline:
             yield inline
         return
-    with mp.get_context("spawn").Pool(workers) as pool:  # Warp and torch do not survive fork
+    pool = _SpawnPool(workers)
+    try:
         yield pool
+    finally:
+        pool.shutdown()
 
 
 def _setup_attempt(args: tuple[SampleConfig, int, int]) -> tuple[int, GraspSetup | None, str]:

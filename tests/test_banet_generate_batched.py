@@ -182,3 +182,25 @@ def test_solver_is_recorded_and_a_resume_with_another_refused(tmp_path):
     path.write_text(json.dumps(data))
     summary = gen.generate(tmp_path, 2, seed=SEED, config=SMALL, shard_size=1, progress=False)
     assert summary.count == 2 and Manifest.load(tmp_path).solver == "cpu"
+
+
+class _KillsItsWorker:
+    """A task argument whose unpickling ends the worker process (as the OOM killer would)."""
+
+    def __reduce__(self):
+        import os
+
+        return (os._exit, (3,))
+
+
+@pytest.mark.parametrize("batched", [False, True])
+def test_a_killed_worker_fails_the_run_instead_of_hanging(batched):
+    from concurrent.futures.process import BrokenProcessPool
+
+    if batched:
+        with gen._task_pool(2) as pool:
+            with pytest.raises(BrokenProcessPool):
+                pool.apply_async(print, (_KillsItsWorker(),)).get()
+    else:
+        with pytest.raises(BrokenProcessPool):
+            next(gen._attempts(_KillsItsWorker(), 0, 0, "cpu", 2))
