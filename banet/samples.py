@@ -134,20 +134,6 @@ def sample_rng(seed: int, attempt: int) -> np.random.Generator:
 
 
 @dataclass(frozen=True)
-class SimulatedGrasp:
-    """The simulated part of a sample, before the view is chosen."""
-
-    mesh: TetMesh
-    attached: np.ndarray
-    material: Material
-    grasp_center: int
-    grasped: np.ndarray
-    force: np.ndarray
-    displacement: np.ndarray
-    stats: dict
-
-
-@dataclass(frozen=True)
 class GraspSetup:
     """A sample up to its nonlinear solve (phase a): what the solve needs and what comes after.
 
@@ -164,6 +150,16 @@ class GraspSetup:
     """(3,) float64 total grasp force, newtons."""
     bcs: BoundaryConditions
     rng: np.random.Generator
+
+
+@dataclass(frozen=True)
+class SimulatedGrasp:
+    """The simulated part of a sample, before the view is chosen: its setup solved."""
+
+    setup: GraspSetup
+    displacement: np.ndarray
+    """(N, 3) float32 static displacement, metres."""
+    stats: dict
 
 
 def _pick_grasp(
@@ -262,16 +258,7 @@ def grasp_result(setup: GraspSetup, res: SolveResult) -> SimulatedGrasp:
     }
     if not res.converged:
         raise SampleFailed(f"static solve did not converge: {stats}")
-    return SimulatedGrasp(
-        setup.mesh,
-        setup.attached,
-        setup.material,
-        setup.grasp_center,
-        setup.grasped,
-        setup.force.astype(np.float32),
-        np.asarray(res.displacement, np.float32),
-        stats,
-    )
+    return SimulatedGrasp(setup, np.asarray(res.displacement, np.float32), stats)
 
 
 def simulate_grasp(
@@ -291,7 +278,8 @@ def finish_sample(
     """Phase (c): visible region, shown displacement, voxel grids and labels, as the arrays a
     shard stores; `rng` continues the stream `simulate_grasp` / `setup_grasp` used."""
     grid = GridSpec() if grid is None else grid
-    mesh = sim.mesh
+    setup = sim.setup
+    mesh = setup.mesh
     deformed = mesh.nodes + sim.displacement
     vis_frac = float(rng.uniform(*config.visible_fraction))
     visible = sample_region(mesh, vis_frac, rng, bounds=VISIBLE_BOUNDS, positions=deformed)
@@ -302,21 +290,21 @@ def finish_sample(
     return {
         "nodes": mesh.nodes,
         "tets": mesh.tets,
-        "attached": sim.attached,
+        "attached": setup.attached,
         "visible": visible,
         "displacement": sim.displacement,
-        "young": np.float32(sim.material.young),
-        "poisson": np.float32(sim.material.poisson),
-        "material_model": np.array(sim.material.model),
-        "grasp_center": np.int32(sim.grasp_center),
-        "grasped": sim.grasped,
-        "grasp_force": sim.force,
+        "young": np.float32(setup.material.young),
+        "poisson": np.float32(setup.material.poisson),
+        "material_model": np.array(setup.material.model),
+        "grasp_center": np.int32(setup.grasp_center),
+        "grasped": setup.grasped,
+        "grasp_force": setup.force.astype(np.float32),
         "converged": np.bool_(sim.stats["converged"]),
         "newton_iterations": np.int32(sim.stats["newton_iterations"]),
         "linear_iterations": np.int32(sim.stats["linear_iterations"]),
         "residual": np.float32(sim.stats["residual"]),
         "input": grid_input.astype(np.float16),
-        "label": label_grid(mesh, sim.attached, grid)[None],
+        "label": label_grid(mesh, setup.attached, grid)[None],
     }
 
 
