@@ -12,6 +12,18 @@ from dissect_env.envs import TissueRetractionEnv
 from dissect_env.envs.vector import SB3VecEnv, TissueRetractionVectorEnv
 
 
+def _start_beside(venv, single):
+    """Reset `venv` with seed 10 and `single` with seed 11 (the seed of sub-env 1) and plan a
+    scripted (oracle) retraction for each: obs, infos, vector policy, o1, i1, single policy."""
+    obs, infos = venv.reset(seed=10)
+    o1, i1 = single.reset(seed=11)
+    policy = ScriptedVectorPolicy(2, ScriptedConfig(source="oracle"))
+    policy.reset(obs, infos)
+    alone = ScriptedRetraction(ScriptedConfig(source="oracle"))
+    alone.reset(o1, i1)
+    return obs, infos, policy, o1, i1, alone
+
+
 def test_make_vec_gives_the_batched_env():
     venv = gym.make_vec("TissueRetraction-v0", num_envs=2, num_points=8)
     assert isinstance(venv, TissueRetractionVectorEnv)
@@ -26,12 +38,7 @@ def test_sub_env_reproduces_the_single_env_with_batched_solves():
     with seed 11, although its solves go through the batch (with env 0's tissue)."""
     venv = TissueRetractionVectorEnv(2)
     single = TissueRetractionEnv()
-    obs, infos = venv.reset(seed=10)
-    o1, i1 = single.reset(seed=11)
-    policy = ScriptedVectorPolicy(2, ScriptedConfig(source="oracle"))
-    policy.reset(obs, infos)
-    alone = ScriptedRetraction(ScriptedConfig(source="oracle"))
-    alone.reset(o1, i1)
+    obs, infos, policy, o1, i1, alone = _start_beside(venv, single)
     solved = 0
     for _ in range(25):
         obs, rew, term, trunc, infos = venv.step(policy.act(obs))
@@ -211,12 +218,7 @@ def test_pooled_sub_env_matches_the_single_pooled_env_across_autoresets(pool):
 
     venv = TissueRetractionVectorEnv(2, max_episode_steps=10, tissue_pool=pool)
     single = PooledRetractionEnv(pool, max_episode_steps=10)
-    obs, infos = venv.reset(seed=10)
-    o1, i1 = single.reset(seed=11)
-    policy = ScriptedVectorPolicy(2, ScriptedConfig(source="oracle"))
-    policy.reset(obs, infos)
-    alone = ScriptedRetraction(ScriptedConfig(source="oracle"))
-    alone.reset(o1, i1)
+    obs, infos, policy, o1, i1, alone = _start_beside(venv, single)
     solved = ends = 0
     for _ in range(24):
         obs, rew, term, trunc, infos = venv.step(policy.act(obs))
