@@ -22,7 +22,7 @@ import time
 from collections import deque
 from collections.abc import Iterator
 from concurrent.futures import Future, ProcessPoolExecutor
-from contextlib import contextmanager, nullcontext
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -92,9 +92,9 @@ def _attempts(
         a = start
         while True:
             while len(window) < 2 * workers:
-                window.append(pool.apply_async(_attempt, ((config, seed, a, device),)))
+                window.append(pool.submit(_attempt, (config, seed, a, device)))
                 a += 1
-            yield window.popleft().get()
+            yield window.popleft().result()
 
 
 def default_batch_size(device: str) -> int:
@@ -112,61 +112,34 @@ def check_batch_size(batch_size) -> int:
     return int(batch_size)
 
 
-@dataclass(frozen=True)
-class _Ready:
-    """A result known already, with the `get` of a pool's AsyncResult (inline runs and
-    attempts dropped before their solve)."""
-
-    value: object
-
-    def get(self) -> object:
-        return self.value
+def _done(value) -> Future:
+    """A Future that already holds `value` (inline runs, attempts dropped before their solve)."""
+    future: Future = Future()
+    future.set_result(value)
+    return future
 
 
 class _Inline:
-    """Runs each task at once in this process, with `Pool.apply_async`'s signature (workers=1)."""
+    """Runs each task at once in this process, with the executor's `submit` (workers=1)."""
 
-    def apply_async(self, fn, args: tuple) -> _Ready:
-        return _Ready(fn(*args))
-
-
-class _SpawnPool:
-    """`workers` spawned processes (Warp and torch do not survive fork) with `Pool.apply_async`'s
-    signature. Built on ProcessPoolExecutor: a worker that dies (killed, out of memory) makes
-    `get` raise BrokenProcessPool, where a multiprocessing Pool would wait forever."""
-
-    def __init__(self, workers: int):
-        self._executor = ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"))
-
-    def apply_async(self, fn, args: tuple) -> _Pending:
-        return _Pending(self._executor.submit(fn, *args))
-
-    def shutdown(self) -> None:
-        self._executor.shutdown(wait=False, cancel_futures=True)
-
-
-@dataclass(frozen=True)
-class _Pending:
-    """A task running in a `_SpawnPool`, with AsyncResult's `get`."""
-
-    future: Future
-
-    def get(self) -> object:
-        return self.future.result()
+    def submit(self, fn, *args) -> Future:
+        return _done(fn(*args))
 
 
 @contextmanager
 def _task_pool(workers: int):
-    """A `_SpawnPool` of `workers` processes, or `_Inline` for one worker."""
+    """`workers` spawned processes (Warp and torch do not survive fork), or `_Inline` for one.
+
+    A ProcessPoolExecutor rather than a multiprocessing Pool: a worker that dies (killed, out
+    of memory) makes `result()` raise BrokenProcessPool, where a Pool would wait forever."""
     if workers <= 1:
-        with nullcontext(_Inline()) as inline:
-            yield inline
+        yield _Inline()
         return
-    pool = _SpawnPool(workers)
+    executor = ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"))
     try:
-        yield pool
+        yield executor
     finally:
-        pool.shutdown()
+        executor.shutdown(wait=False, cancel_futures=True)
 
 
 def _setup_attempt(args: tuple[SampleConfig, int, int]) -> tuple[int, GraspSetup | None, str]:
@@ -189,9 +162,7 @@ def _finish_attempt(args: tuple[SampleConfig, int, GraspSetup, SolveResult]) -> 
 
 def _submit_setups(pool, config: SampleConfig, seed: int, first: int, size: int) -> list:
     """Start phase (a) of attempts first .. first + size - 1; their handles, in order."""
-    return [
-        pool.apply_async(_setup_attempt, ((config, seed, a),)) for a in range(first, first + size)
-    ]
+    return [pool.submit(_setup_attempt, (config, seed, a)) for a in range(first, first + size)]
 
 
 def _solve_window(
@@ -210,9 +181,9 @@ def _submit_finishes(
 ) -> list:
     """Start phase (c) of a solved window; handles of its outcomes, in attempt order."""
     return [
-        _Ready((a, None, why))
+        _done((a, None, why))
         if setup is None
-        else pool.apply_async(_finish_attempt, ((config, a, setup, res),))
+        else pool.submit(_finish_attempt, (config, a, setup, res))
         for (a, setup, why), res in zip(window, results, strict=True)
     ]
 
@@ -232,12 +203,12 @@ def _batched_attempts(
         setups = _submit_setups(pool, config, seed, first, batch_size)
         finishing: list = []
         while True:
-            window = [h.get() for h in setups]
+            window = [h.result() for h in setups]
             first += batch_size
             setups = _submit_setups(pool, config, seed, first, batch_size)
             results = _solve_window(config, window, device)
             for handle in finishing:
-                yield handle.get()
+                yield handle.result()
             finishing = _submit_finishes(pool, config, window, results)
 
 

@@ -200,7 +200,7 @@ def test_a_killed_worker_fails_the_run_instead_of_hanging(batched):
     if batched:
         with gen._task_pool(2) as pool:
             with pytest.raises(BrokenProcessPool):
-                pool.apply_async(print, (_KillsItsWorker(),)).get()
+                pool.submit(print, _KillsItsWorker()).result()
     else:
         with pytest.raises(BrokenProcessPool):
             next(gen._attempts(_KillsItsWorker(), 0, 0, "cpu", 2))
