@@ -36,7 +36,12 @@ from gymnasium.vector.utils import batch_space
 
 from dissect_env.envs.retraction import make_config
 from dissect_env.envs.tissue_pool import TissuePool
-from dissect_env.envs.vector import TissueRetractionVectorEnv, _check_pool_args, parse_reset
+from dissect_env.envs.vector import (
+    TissueRetractionVectorEnv,
+    _check_pool_args,
+    _copy,
+    parse_reset,
+)
 
 # Counters of `TissueRetractionVectorEnv` that `stats()` reports per shard.
 _STATS = (
@@ -156,7 +161,6 @@ class ShardedRetractionVectorEnv(VectorEnv):
         own = set(inspect.signature(TissueRetractionVectorEnv.__init__).parameters)
         overrides = {k: v for k, v in kwargs.items() if k not in own}
         config = make_config(kwargs.get("config"), **overrides)  # checked here, before spawning
-        mode = AutoresetMode(kwargs.get("autoreset_mode", AutoresetMode.SAME_STEP))
         if isinstance(tissue_pool, int | np.integer) and not isinstance(tissue_pool, bool):
             seed = kwargs.pop("tissue_pool_seed", 0)
             workers = kwargs.pop("tissue_pool_workers", 0)
@@ -194,7 +198,6 @@ class ShardedRetractionVectorEnv(VectorEnv):
         self.action_space = batch_space(single_act, num_envs)
         self.metadata = dict(metadata)
         self.render_mode = kwargs.get("render_mode")
-        self._mode = mode
         self._obs: dict | None = None
         self._ended = np.zeros(num_envs, dtype=bool)
 
@@ -285,7 +288,8 @@ class ShardedRetractionVectorEnv(VectorEnv):
                 f"actions: expected shape ({self.num_envs}, "
                 f"{', '.join(map(str, self.single_action_space.shape))}), got {actions.shape}"
             )
-        if self._mode == AutoresetMode.DISABLED and self._ended.any():
+        disabled = AutoresetMode(self.metadata["autoreset_mode"]) == AutoresetMode.DISABLED
+        if disabled and self._ended.any():
             raise RuntimeError(
                 "step: some sub-envs ended; reset them with options={'reset_mask': ...}"
             )
@@ -333,10 +337,6 @@ class ShardedRetractionVectorEnv(VectorEnv):
 
     def close_extras(self, **kwargs) -> None:
         self._stop_workers()
-
-
-def _copy(obs: dict) -> dict:
-    return {k: np.array(v, copy=True) for k, v in obs.items()}
 
 
 def _concat_obs(parts: list[dict]) -> dict:
