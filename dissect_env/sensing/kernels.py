@@ -19,12 +19,33 @@ BACK_FACING = wp.constant(2)
 OCCLUDED = wp.constant(3)
 
 
+@wp.struct
+class Intrinsics:
+    """Pinhole intrinsics of the image: focal lengths, principal point and size (px)."""
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    width: float
+    height: float
+
+
+@wp.struct
+class ViewTest:
+    """Settings of the node visibility tests: depth range (m), facing cosine, mode, ray slack."""
+
+    min_depth: float
+    max_depth: float
+    max_cos: float
+    per_face: int
+    eps: float
+
+
 @wp.func
-def pixel_ray(
-    u: float, v: float, fx: float, fy: float, cx: float, cy: float, cam_rot: wp.mat33
-) -> wp.vec3:
+def pixel_ray(u: float, v: float, intr: Intrinsics, cam_rot: wp.mat33) -> wp.vec3:
     """World direction (not normalised, camera-frame z = 1) of the ray through pixel (u, v)."""
-    return cam_rot * wp.vec3((u - cx) / fx, (v - cy) / fy, 1.0)
+    return cam_rot * wp.vec3((u - intr.cx) / intr.fx, (v - intr.cy) / intr.fy, 1.0)
 
 
 @wp.kernel
@@ -32,10 +53,7 @@ def render_kernel(
     meshes: wp.array(dtype=wp.uint64),
     cam_rot: wp.mat33,
     origin: wp.vec3,
-    fx: float,
-    fy: float,
-    cx: float,
-    cy: float,
+    intr: Intrinsics,
     max_t: float,
     depth: wp.array2d(dtype=float),
     obj: wp.array2d(dtype=wp.int32),
@@ -44,7 +62,7 @@ def render_kernel(
     cos_incidence: wp.array2d(dtype=float),
 ):
     v, u = wp.tid()
-    ray = pixel_ray(float(u), float(v), fx, fy, cx, cy, cam_rot)
+    ray = pixel_ray(float(u), float(v), intr, cam_rot)
     inv_len = 1.0 / wp.length(ray)
     d = ray * inv_len
     best = max_t
@@ -88,28 +106,20 @@ def _view_and_facing(
     star_faces: wp.array(dtype=wp.int32),
     world_to_cam: wp.mat33,
     origin: wp.vec3,
-    fx: float,
-    fy: float,
-    cx: float,
-    cy: float,
-    width: float,
-    height: float,
-    min_depth: float,
-    max_depth: float,
-    max_cos: float,
-    per_face: int,
+    intr: Intrinsics,
+    test: ViewTest,
 ):
     """OUTSIDE_VIEW, BACK_FACING, or VISIBLE when the node at `x` still needs the occlusion
     test; the faces star_faces[star_lo:star_hi] around it are read at `points`."""
     rel = x - origin
     pc = world_to_cam * rel
     z = pc[2]
-    if z < min_depth or z > max_depth:
+    if z < test.min_depth or z > test.max_depth:
         return OUTSIDE_VIEW
-    u = fx * pc[0] / z + cx
-    v = fy * pc[1] / z + cy
+    u = intr.fx * pc[0] / z + intr.cx
+    v = intr.fy * pc[1] / z + intr.cy
     # Nearest pixel centre inside the image, as robots.camera.Camera.in_view.
-    if u < -0.5 or u >= width - 0.5 or v < -0.5 or v >= height - 0.5:
+    if u < -0.5 or u >= intr.width - 0.5 or v < -0.5 or v >= intr.height - 0.5:
         return OUTSIDE_VIEW
     # Facing test on the faces around the node at the current positions: either some face
     # faces the camera (per_face), or the area-weighted vertex normal does.
@@ -124,12 +134,12 @@ def _view_and_facing(
         nf_len = wp.length(nf)
         if nf_len > 0.0:
             best = wp.min(best, wp.dot(nf, d) / nf_len)
-    if per_face == 0:
+    if test.per_face == 0:
         n_len = wp.length(n)
         best = wp.float32(2.0)
         if n_len > 0.0:
             best = wp.dot(n, d) / n_len
-    if best >= max_cos:
+    if best >= test.max_cos:
         return BACK_FACING
     return VISIBLE
 
@@ -144,31 +154,22 @@ def visibility_kernel(
     faces: wp.array(dtype=wp.int32),
     world_to_cam: wp.mat33,
     origin: wp.vec3,
-    fx: float,
-    fy: float,
-    cx: float,
-    cy: float,
-    width: float,
-    height: float,
-    min_depth: float,
-    max_depth: float,
-    max_cos: float,
-    per_face: int,
-    eps: float,
+    intr: Intrinsics,
+    test: ViewTest,
     code: wp.array(dtype=wp.int8),
 ):
     i = wp.tid()
     x = points[nodes[i]]
     c = _view_and_facing(
         points, faces, x, star_start[i], star_start[i + 1], star_faces, world_to_cam, origin,
-        fx, fy, cx, cy, width, height, min_depth, max_depth, max_cos, per_face,
+        intr, test,
     )  # fmt: skip
     if c != VISIBLE:
         code[i] = wp.int8(c)
         return
     rel = x - origin
     dist = wp.length(rel)
-    limit = dist - eps
+    limit = dist - test.eps
     if limit > 0.0:
         for k in range(meshes.shape[0]):
             q = wp.mesh_query_ray(meshes[k], origin, rel / dist, limit)
@@ -184,12 +185,7 @@ def shadow_kernel(
     cam_rot: wp.mat33,
     origin: wp.vec3,
     second: wp.vec3,
-    fx: float,
-    fy: float,
-    cx: float,
-    cy: float,
-    width: float,
-    height: float,
+    intr: Intrinsics,
     eps: float,
     depth: wp.array2d(dtype=float),
     shadow: wp.array2d(dtype=wp.uint8),
@@ -201,14 +197,14 @@ def shadow_kernel(
     if z <= 0.0:
         shadow[v, u] = wp.uint8(0)
         return
-    p = origin + pixel_ray(float(u), float(v), fx, fy, cx, cy, cam_rot) * z
+    p = origin + pixel_ray(float(u), float(v), intr, cam_rot) * z
     rel = p - second
     pc = wp.transpose(cam_rot) * rel
     out = pc[2] <= 0.0
     if not out:
-        us = fx * pc[0] / pc[2] + cx
-        vs = fy * pc[1] / pc[2] + cy
-        out = us < -0.5 or us >= width - 0.5 or vs < -0.5 or vs >= height - 0.5
+        us = intr.fx * pc[0] / pc[2] + intr.cx
+        vs = intr.fy * pc[1] / pc[2] + intr.cy
+        out = us < -0.5 or us >= intr.width - 0.5 or vs < -0.5 or vs >= intr.height - 0.5
     if not out:
         dist = wp.length(rel)
         limit = dist - eps
@@ -235,17 +231,8 @@ def batch_visibility_kernel(
     star_faces: wp.array(dtype=wp.int32),
     world_to_cam: wp.array(dtype=wp.mat33),
     origins: wp.array(dtype=wp.vec3),
-    fx: float,
-    fy: float,
-    cx: float,
-    cy: float,
-    width: float,
-    height: float,
-    min_depth: float,
-    max_depth: float,
-    max_cos: float,
-    per_face: int,
-    eps: float,
+    intr: Intrinsics,
+    test: ViewTest,
     code: wp.array(dtype=wp.int8),
 ):
     # visibility_kernel over (scene, surface node) pairs of many scenes: pair i is node
@@ -261,14 +248,14 @@ def batch_visibility_kernel(
     x = points[nodes[i]]
     c = _view_and_facing(
         points, faces, x, star_start[i], star_start[i + 1], star_faces, world_to_cam[s], origin,
-        fx, fy, cx, cy, width, height, min_depth, max_depth, max_cos, per_face,
+        intr, test,
     )  # fmt: skip
     if c != VISIBLE:
         code[i] = wp.int8(c)
         return
     rel = x - origin
     dist = wp.length(rel)
-    limit = dist - eps
+    limit = dist - test.eps
     if limit > 0.0:
         for k in range(scene_counts[s]):
             q = wp.mesh_query_ray(scene_meshes[s, k], origin, rel / dist, limit)

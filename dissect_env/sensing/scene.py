@@ -52,10 +52,20 @@ def check_device(device) -> str:
     return device
 
 
+def _intrinsics(k) -> kernels.Intrinsics:
+    """The kernels' `Intrinsics` of camera intrinsics `k`."""
+    intr = kernels.Intrinsics()
+    intr.fx, intr.fy, intr.cx, intr.cy = float(k.fx), float(k.fy), float(k.cx), float(k.cy)
+    intr.width, intr.height = float(k.width), float(k.height)
+    return intr
+
+
 def _view_args(k, max_cos: float, facing: str, eps: float) -> list:
-    """The intrinsics and test settings the visibility kernels take, in their order."""
-    view = (k.fx, k.fy, k.cx, k.cy, k.width, k.height, k.min_depth, k.max_depth)
-    return [*(float(v) for v in view), max_cos, int(facing == "face"), eps]
+    """The `Intrinsics` and `ViewTest` arguments of the visibility kernels, in their order."""
+    test = kernels.ViewTest()
+    test.min_depth, test.max_depth = float(k.min_depth), float(k.max_depth)
+    test.max_cos, test.per_face, test.eps = max_cos, int(facing == "face"), eps
+    return [_intrinsics(k), test]
 
 
 def _check_camera(camera) -> Camera:
@@ -329,12 +339,12 @@ class Scene:
         cos_inc = self._buffer("cos", hw, float)
         rot = _mat33(camera.pose[:3, :3])
         origin = _vec3(camera.position)
-        intr = [float(k.fx), float(k.fy), float(k.cx), float(k.cy)]
+        intr = _intrinsics(k)
         ids = self._mesh_ids()
         wp.launch(
             kernels.render_kernel,
             dim=hw,
-            inputs=[ids, rot, origin, *intr, MAX_RAY_LENGTH],
+            inputs=[ids, rot, origin, intr, MAX_RAY_LENGTH],
             outputs=[depth, obj, face, bary, cos_inc],
             device=self.device,
         )
@@ -345,17 +355,7 @@ class Scene:
             wp.launch(
                 kernels.shadow_kernel,
                 dim=hw,
-                inputs=[
-                    ids,
-                    rot,
-                    origin,
-                    _vec3(second),
-                    *intr,
-                    float(k.width),
-                    float(k.height),
-                    _shadow_eps(k.max_depth),
-                    depth,
-                ],
+                inputs=[ids, rot, origin, _vec3(second), intr, _shadow_eps(k.max_depth), depth],
                 outputs=[sh],
                 device=self.device,
             )
