@@ -691,21 +691,38 @@ def direction_measures(
 # absolute surface height lost ~1e-9 m to cancellation, and the penalty force k g with it
 # (k ~ 1e5 N/m: ~1e-4 N, the weight of a node) -- a phantom draped over the capsule could not
 # balance its weight at rest. Measured from rest, the gap keeps the relative precision of u.
+@wp.struct
+class ContactGeometry:
+    """Per-node penalty stiffnesses, per-tissue plane and height-field obstacles, and each
+    node's rest gaps and height-field cell (`Engine.set_obstacles`)."""
+
+    k_node: wp.array(dtype=float)
+    plane_on: wp.array(dtype=int)
+    plane_n: wp.array(dtype=wp.vec3)
+    hf_off: wp.array(dtype=int)
+    hf_nx: wp.array(dtype=int)
+    hf_ny: wp.array(dtype=int)
+    hf_dx: wp.array(dtype=float)
+    hf_vals: wp.array(dtype=float)
+    rest_gap: wp.array(dtype=wp.vec2)
+    rest_cell: wp.array(dtype=wp.vec2i)
+    rest_frac: wp.array(dtype=wp.vec2)
+    rest_on: wp.array(dtype=int)
+
+
 @wp.func
-def height_field(
-    u: wp.vec3,
-    cell: wp.vec2i,
-    frac: wp.vec2,
-    rest_on: int,
-    off: int,
-    nx: int,
-    ny: int,
-    dx: float,
-    vals: wp.array(dtype=float),
-) -> wp.vec4:
-    """(on the grid: 1 or 0, dh, dh/dx, dh/dy) of the bilinear height field at X + u, where
-    X lies in grid cell `cell` at fractional position `frac`; dh = h(X + u) - h(X) when X is
-    on the grid (`rest_on`), else h(X + u) itself."""
+def height_field(geo: ContactGeometry, ts: int, n: int, u: wp.vec3) -> wp.vec4:
+    """(on the grid: 1 or 0, dh, dh/dx, dh/dy) of tissue `ts`'s bilinear height field at
+    X + u, where node n's rest position X lies in grid cell `cell` at fractional position
+    `frac`; dh = h(X + u) - h(X) when X is on the grid (`rest_on`), else h(X + u) itself."""
+    cell = geo.rest_cell[n]
+    frac = geo.rest_frac[n]
+    rest_on = geo.rest_on[n]
+    off = geo.hf_off[ts]
+    nx = geo.hf_nx[ts]
+    ny = geo.hf_ny[ts]
+    dx = geo.hf_dx[ts]
+    vals = geo.hf_vals
     sx = u[0] / dx
     sy = u[1] / dx
     fx = frac[0] + sx
@@ -764,18 +781,7 @@ def eval_contact(
     node_tissue: wp.array(dtype=int),
     tissue_active: wp.array(dtype=int),
     constrained: wp.array(dtype=int),
-    k_node: wp.array(dtype=float),
-    plane_on: wp.array(dtype=int),
-    plane_n: wp.array(dtype=wp.vec3),
-    hf_off: wp.array(dtype=int),
-    hf_nx: wp.array(dtype=int),
-    hf_ny: wp.array(dtype=int),
-    hf_dx: wp.array(dtype=float),
-    hf_vals: wp.array(dtype=float),
-    rest_gap: wp.array(dtype=wp.vec2),
-    rest_cell: wp.array(dtype=wp.vec2i),
-    rest_frac: wp.array(dtype=wp.vec2),
-    rest_on: wp.array(dtype=int),
+    geo: ContactGeometry,
     resid: wp.array(dtype=wp.vec3),
     force: wp.array(dtype=wp.vec3),
     stiff: wp.array(dtype=wp.mat33),
@@ -786,14 +792,14 @@ def eval_contact(
     Hessian (energy and force are zero there), so a tissue resting on the obstacle (every
     rest node within `tolerance` of it has gap 0 at rest) feels its stiffness from the first
     step: without it the first Newton step at rest is the unsupported sag (cm), which the
-    line search cannot shorten to the um the tissue really moves. `rest_gap` holds each
+    line search cannot shorten to the um the tissue really moves. `geo.rest_gap` holds each
     node's plane and height-field gap at rest (less its rest offset; the height field's with
     h(X) only where X is on the grid, see `height_field`)."""
     n = wp.tid()
     ts = node_tissue[n]
     if tissue_active[ts] == 0:
         return
-    k = k_node[n]
+    k = geo.k_node[n]
     if constrained[n] != 0 or k == 0.0:
         force[n] = wp.vec3()
         stiff[n] = wp.mat33()
@@ -803,19 +809,16 @@ def eval_contact(
     e = 0.0
     g = wp.vec3()
     kk = wp.mat33()
-    g0 = rest_gap[n]
-    if plane_on[ts] != 0:
-        nrm = plane_n[ts]
+    g0 = geo.rest_gap[n]
+    if geo.plane_on[ts] != 0:
+        nrm = geo.plane_n[ts]
         gp = g0[0] + wp.dot(nrm, un)
         if gp <= 0.0:
             e += gp * gp
             g += gp * nrm
             kk += wp.outer(nrm, nrm)
-    if hf_nx[ts] > 0:
-        cell = rest_cell[n]
-        frac = rest_frac[n]
-        on = rest_on[n]
-        hf = height_field(un, cell, frac, on, hf_off[ts], hf_nx[ts], hf_ny[ts], hf_dx[ts], hf_vals)
+    if geo.hf_nx[ts] > 0:
+        hf = height_field(geo, ts, n, un)
         gh = g0[1] + un[2] - hf[1]
         if hf[0] > 0.0 and gh <= 0.0:
             dg = wp.vec3(-hf[2], -hf[3], 1.0)
@@ -836,18 +839,7 @@ def contact_increment(
     tissue_step: wp.array(dtype=float),
     tissue_active: wp.array(dtype=int),
     constrained: wp.array(dtype=int),
-    k_node: wp.array(dtype=float),
-    plane_on: wp.array(dtype=int),
-    plane_n: wp.array(dtype=wp.vec3),
-    hf_off: wp.array(dtype=int),
-    hf_nx: wp.array(dtype=int),
-    hf_ny: wp.array(dtype=int),
-    hf_dx: wp.array(dtype=float),
-    hf_vals: wp.array(dtype=float),
-    rest_gap: wp.array(dtype=wp.vec2),
-    rest_cell: wp.array(dtype=wp.vec2i),
-    rest_frac: wp.array(dtype=wp.vec2),
-    rest_on: wp.array(dtype=int),
+    geo: ContactGeometry,
     out: wp.array2d(dtype=float),
 ):
     """Rows 0, 1: the penalty energy change of each node from u to u + step * d, and its size."""
@@ -855,24 +847,19 @@ def contact_increment(
     ts = node_tissue[n]
     out[0, n] = 0.0
     out[1, n] = 0.0
-    k = k_node[n]
+    k = geo.k_node[n]
     if tissue_active[ts] == 0 or constrained[n] != 0 or k == 0.0:
         return
     un = u[n]
     dx = tissue_step[ts] * d[n]
-    g0 = rest_gap[n]
+    g0 = geo.rest_gap[n]
     de = 0.0
-    if plane_on[ts] != 0:
-        nrm = plane_n[ts]
+    if geo.plane_on[ts] != 0:
+        nrm = geo.plane_n[ts]
         de += penalty_increment(g0[0] + wp.dot(nrm, un), wp.dot(nrm, dx))
-    if hf_nx[ts] > 0:
-        cell = rest_cell[n]
-        frac = rest_frac[n]
-        on = rest_on[n]
-        h0 = height_field(un, cell, frac, on, hf_off[ts], hf_nx[ts], hf_ny[ts], hf_dx[ts], hf_vals)
-        h1 = height_field(
-            un + dx, cell, frac, on, hf_off[ts], hf_nx[ts], hf_ny[ts], hf_dx[ts], hf_vals
-        )
+    if geo.hf_nx[ts] > 0:
+        h0 = height_field(geo, ts, n, un)
+        h1 = height_field(geo, ts, n, un + dx)
         # Off the grid the height field does not constrain: its gap there counts as +inf.
         ga = wp.inf
         gb = wp.inf

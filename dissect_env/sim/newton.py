@@ -420,19 +420,21 @@ class Engine:
             return wp.array(np.ascontiguousarray(a), dtype=dtype, device=d)
 
         self.k_node = arr(k_node.astype(np.float32), float)
-        self.obstacle_args = [
-            arr(plane_on, int),
-            arr(plane_n, wp.vec3),
-            arr(hf_off, int),
-            arr(hf_nx, int),
-            arr(hf_ny, int),
-            arr(hf_dx, float),
-            arr(np.concatenate(grids).astype(np.float32), float),
-            arr(rest_gap.astype(np.float32), wp.vec2),
-            arr(rest_cell, wp.vec2i),
-            arr(rest_frac.astype(np.float32), wp.vec2),
-            arr(rest_on, int),
-        ]
+        # Built with its arrays: the struct holds them, so it stays valid until the next call.
+        geo = kernels.ContactGeometry()
+        geo.k_node = self.k_node
+        geo.plane_on = arr(plane_on, int)
+        geo.plane_n = arr(plane_n, wp.vec3)
+        geo.hf_off = arr(hf_off, int)
+        geo.hf_nx = arr(hf_nx, int)
+        geo.hf_ny = arr(hf_ny, int)
+        geo.hf_dx = arr(hf_dx, float)
+        geo.hf_vals = arr(np.concatenate(grids).astype(np.float32), float)
+        geo.rest_gap = arr(rest_gap.astype(np.float32), wp.vec2)
+        geo.rest_cell = arr(rest_cell, wp.vec2i)
+        geo.rest_frac = arr(rest_frac.astype(np.float32), wp.vec2)
+        geo.rest_on = arr(rest_on, int)
+        self.contact_geometry = geo
 
     def _contact_forces(self) -> None:
         """Penalty forces, energy and Hessian blocks at u; adds the gradient to the residual."""
@@ -444,8 +446,7 @@ class Engine:
                 self.node_tissue,
                 self.active,
                 self.constrained,
-                self.k_node,
-                *self.obstacle_args,
+                self.contact_geometry,
                 self.resid,
                 self.contact_force,
                 self.contact_stiff,
@@ -1073,8 +1074,7 @@ class Engine:
                     self.step,
                     self.active,
                     self.constrained,
-                    self.k_node,
-                    *self.obstacle_args,
+                    self.contact_geometry,
                     self.node_vals,
                 ],
             )
