@@ -3,8 +3,11 @@
 # data/training pipeline (PIPELINE=0: not), then CPU == CUDA tests and the GPU benchmarks.
 # PIPE_MINUTES: minutes from now by which training must end (the pipeline evaluates after).
 # BENCH=all (default) runs every benchmark; BENCH=env only the vector env (bench_env.sh; the
-# others were measured on 2026-12-14, see the README); BENCH=none none of them.
+# others were measured on 2026-12-14, see the README); BENCH=gen the CPU == CUDA tests, then
+# the training set's generation (generate.sh, batched on CUDA) until the call's CALL_SECONDS
+# (default 590) are nearly up; BENCH=none none of them.
 source "$(dirname "$0")/common.sh"
+T_CALL=$(date +%s)
 python3 .warp-b/install.py || exit 1
 python3 -c "import lzma, shutil; shutil.copyfileobj(lzma.open('.warp-c/warp-clang.so.xz'), open('/tmp/warp/site/warp/bin/warp-clang.so', 'wb'))" || exit 1
 [ -d .wheels-b ] && python3 -m pip install -q --no-deps --no-index --no-compile --target /tmp/pylib .wheels-b/*.whl
@@ -22,13 +25,22 @@ if [ "${BENCH:-all}" = none ]; then
   sleep 5; source "$(dirname "$0")/collect.sh"
   exit 0
 fi
+cuda_tests() {
+  log "CPU == CUDA tests"
+  step 150 python3 -m pytest -q -p no:cacheprovider tests/test_cuda.py tests/test_sim_batch.py::test_cpu_equals_cuda tests/test_sensing.py::test_cuda_gives_the_cpu_results 2>&1 | tail -15 | tee "$OUT/cuda_tests.txt"
+}
+if [ "${BENCH:-all}" = gen ]; then
+  cuda_tests
+  GEN_DEVICE=${GEN_DEVICE:-cuda} GEN_BATCH=${GEN_BATCH:-256} GEN_LIMIT=$(( ${CALL_SECONDS:-590} - 20 - $(date +%s) + T_CALL )) \
+    bash "$(dirname "$0")/generate.sh"
+  exit 0
+fi
 if [ "${BENCH:-all}" = env ]; then
   bash "$(dirname "$0")/bench_env.sh"
   source "$(dirname "$0")/collect.sh"
   exit 0
 fi
-log "CPU == CUDA tests"
-step 150 python3 -m pytest -q -p no:cacheprovider tests/test_cuda.py tests/test_sim_batch.py::test_cpu_equals_cuda tests/test_sensing.py::test_cuda_gives_the_cpu_results 2>&1 | tail -15 | tee "$OUT/cuda_tests.txt"
+cuda_tests
 log "simulator batch benchmark"
 step 130 python3 examples/bench_sim.py --device cuda --batch-sizes 1,64,256,1024 2>&1 | tee "$OUT/bench_sim_cuda.txt"
 log "BA-Net network latency (CUDA, with host-device copies)"
