@@ -34,11 +34,22 @@ if [ "${NUM_TEST:-380}" != 0 ]; then
   cp $DATA/test/manifest.json $P/test_manifest.json
 fi
 cp $DATA/train/manifest.json $P/train_manifest.json
-EPOCHS=$(python3 examples/gpu/plan_epochs.py --device $DEV --repeats ${PLAN_REPEATS:-12} ${PLAN_ARGS:-} --train $DATA/train --deadline $PIPE_DEADLINE 2>> $P/state)
+# RESUME_FROM: a folder with an earlier machine's last.pt, its optimizer file, config.json and
+# log.csv (collect.sh brings them back under $OUT/run): continue that run, whose epoch count
+# (and so its one-cycle schedule) is fixed by its config, on the regenerated training set.
+RESUME=
+if [ -n "${RESUME_FROM:-}" ] && [ -f "$RESUME_FROM/last.pt" ]; then
+  mkdir -p $RUN && cp $RESUME_FROM/* $RUN/
+  EPOCHS=$(python3 -c "import json; print(json.load(open('$RUN/config.json'))['epochs'])")
+  RESUME=--resume
+  state "resume $RESUME_FROM: epoch $(tail -1 $RUN/log.csv | cut -d, -f1) of $EPOCHS"
+else
+  EPOCHS=$(python3 examples/gpu/plan_epochs.py --device $DEV --repeats ${PLAN_REPEATS:-12} ${PLAN_ARGS:-} --train $DATA/train --deadline $PIPE_DEADLINE 2>> $P/state)
+fi
 MINUTES=$(python3 -c "import time; print(round(max(1.0, ($PIPE_DEADLINE - time.time()) / 60), 2))")
 state "train: $EPOCHS epochs, at most $MINUTES minutes"
 python3 -m banet.cli train --data $DATA/train --out $RUN --device $DEV --preload --num-workers 8 \
-  --no-deterministic --epochs ${EPOCHS:-40} --max-minutes $MINUTES --no-progress ${TRAIN_ARGS:-} > $P/train.txt 2>&1 || state "train exited $?"
+  --no-deterministic --epochs ${EPOCHS:-40} --max-minutes $MINUTES --no-progress $RESUME ${TRAIN_ARGS:-} > $P/train.txt 2>&1 || state "train exited $?"
 cp $RUN/log.csv $P/ 2>/dev/null
 if [ "${NUM_TEST:-380}" != 0 ]; then
   state "evaluate"
