@@ -14,8 +14,9 @@ python3 -c "import lzma, shutil; shutil.copyfileobj(lzma.open('.warp-c/warp-clan
 python3 -c "import warp as wp; wp.init(); print('warp', wp.__version__, 'cpu', wp.is_cpu_available(), wp.get_cuda_devices())"
 rm -rf /tmp/proj && mkdir -p /tmp/proj && cp -r banet dissect_env robots agents examples tests pyproject.toml /tmp/proj/
 if [ "${PIPELINE:-1}" != 0 ]; then
-  export PIPE_DEADLINE=$(( $(date +%s) + 60 * ${PIPE_MINUTES:-19} ))
-  (cd /tmp/proj && GEN_WORKERS=${GEN_WORKERS:-13} setsid nohup bash examples/gpu/pipeline.sh > /tmp/pipeline.log 2>&1 < /dev/null &)
+  export PIPE_DEADLINE=$(python3 -c "import time; print(int(time.time() + 60 * float('${PIPE_MINUTES:-19}')))") || exit 1
+  # nice: the machine's own agent (transfers, the next call) keeps a share of the 16 cores.
+  (cd /tmp/proj && GEN_WORKERS=${GEN_WORKERS:-13} setsid nohup nice -n 10 bash examples/gpu/pipeline.sh > /tmp/pipeline.log 2>&1 < /dev/null &)
   log "pipeline started, training ends by $(date -d @$PIPE_DEADLINE +%T)"
 fi
 T0=$(date +%s)
