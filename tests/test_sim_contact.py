@@ -245,7 +245,7 @@ def test_contact_force_keeps_float32_precision_far_from_the_origin():
     u[bottom, 2] = h1 - h0[bottom] - 1e-8
     solver = StaticSolver(mesh, Material(10e3, 0.4, model="neohookean"))
     fc = solver.contact_forces(u, BoundaryConditions(obstacle=ob)).astype(np.float64)
-    k = solver.engine.k_node.numpy().astype(np.float64)[bottom]
+    k = solver.engine.contact_geometry.k_node.numpy().astype(np.float64)[bottom]
     gap = u[bottom, 2].astype(np.float64) - (h1 - h0[bottom])  # measured from rest
     assert (gap < 0).all()
     want = -k * gap  # -k g (-h_x, -h_y, 1)

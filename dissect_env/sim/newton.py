@@ -419,10 +419,9 @@ class Engine:
         def arr(a, dtype):
             return wp.array(np.ascontiguousarray(a), dtype=dtype, device=d)
 
-        self.k_node = arr(k_node.astype(np.float32), float)
         # Built with its arrays: the struct holds them, so it stays valid until the next call.
         geo = kernels.ContactGeometry()
-        geo.k_node = self.k_node
+        geo.k_node = arr(k_node.astype(np.float32), float)
         geo.plane_on = arr(plane_on, int)
         geo.plane_n = arr(plane_n, wp.vec3)
         geo.hf_off = arr(hf_off, int)
