@@ -221,6 +221,48 @@ def _run_generate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_pack_arguments(p: argparse.ArgumentParser, source: str, help_in: str, help_out: str):
+    """The arguments `banet pack` and `banet unpack` share: what to read, where to write."""
+    p.add_argument(source, help=help_in)
+    p.add_argument("--out", required=True, help=help_out)
+    p.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
+    p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+
+
+def _add_pack(p: argparse.ArgumentParser) -> None:
+    _add_pack_arguments(
+        p, "data", "dataset directory made by `banet generate`", "pack file to write (.npz)"
+    )
+
+
+def _run_pack(args: argparse.Namespace) -> int:
+    from banet.packs import pack_dataset
+
+    s = pack_dataset(args.data, args.out, workers=args.workers, progress=not args.no_progress)
+    print(
+        f"packed {s.samples} samples of {s.shards} shards into {args.out}: "
+        f"{s.bytes / 2**20:.1f} MiB ({s.bytes / max(s.samples, 1) / 1024:.1f} KiB a sample), "
+        f"{s.seconds:.1f} s"
+    )
+    return 0
+
+
+def _add_unpack(p: argparse.ArgumentParser) -> None:
+    _add_pack_arguments(
+        p, "pack", "pack file made by `banet pack`", "dataset directory (resumes if it exists)"
+    )
+
+
+def _run_unpack(args: argparse.Namespace) -> int:
+    from banet.packs import format_unpack, unpack_dataset
+
+    summary = unpack_dataset(
+        args.pack, args.out, workers=args.workers, progress=not args.no_progress
+    )
+    print(format_unpack(summary))
+    return 0
+
+
 def _add_inspect(p: argparse.ArgumentParser) -> None:
     p.add_argument("path", help="dataset directory")
     p.add_argument(
@@ -417,12 +459,22 @@ SUBCOMMANDS: dict[
         _run_evaluate,
     ),
     "inspect": ("dataset statistics and a PNG of a few samples", _add_inspect, _run_inspect),
+    "pack": (
+        "a dataset as its draws and solutions (a few KB a sample; `banet unpack` rebuilds it)",
+        _add_pack,
+        _run_pack,
+    ),
     "phantoms": (
         "Table II: the paper's phantom experiment in simulation (DSC, TPR, AVE, AVE Same)",
         _add_phantoms,
         _run_phantoms,
     ),
     "train": ("train the BA-Net UNet (checkpoints, --resume, CSV log)", _add_train, _run_train),
+    "unpack": (
+        "rebuild the dataset of a `banet pack` file (voxel grids and labels, no solves)",
+        _add_unpack,
+        _run_unpack,
+    ),
 }
 
 

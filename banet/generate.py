@@ -87,7 +87,7 @@ def _attempts(
         while True:
             yield _attempt((config, seed, a, device))
             a += 1
-    with _task_pool(workers) as pool:
+    with task_pool(workers) as pool:
         window: deque = deque()
         a = start
         while True:
@@ -127,7 +127,7 @@ class _Inline:
 
 
 @contextmanager
-def _task_pool(workers: int):
+def task_pool(workers: int):
     """`workers` spawned processes (Warp and torch do not survive fork), or `_Inline` for one.
 
     A ProcessPoolExecutor rather than a multiprocessing Pool: a worker that dies (killed, out
@@ -198,7 +198,7 @@ def _batched_attempts(
     three windows are in flight (memory stays bounded); a run that stops wastes at most the
     one solve ahead.
     """
-    with _task_pool(workers) as pool:
+    with task_pool(workers) as pool:
         first = start
         setups = _submit_setups(pool, config, seed, first, batch_size)
         finishing: list = []

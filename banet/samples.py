@@ -110,6 +110,17 @@ class SampleConfig:
     def to_dict(self) -> dict:
         return asdict(self)
 
+    @classmethod
+    def from_dict(cls, data: dict) -> SampleConfig:
+        """The config `to_dict` gave, also after a JSON round trip (lists back to tuples)."""
+
+        def fields_of(d: dict) -> dict:
+            return {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
+
+        kw = fields_of(data)
+        kw["tissue"] = TissueConfig(**fields_of(data.get("tissue", {})))
+        return cls(**kw)
+
 
 class SampleFailed(RuntimeError):
     """The sample cannot be used (no free grasp point, solver did not converge); it is dropped."""
@@ -138,7 +149,8 @@ class GraspSetup:
     """A sample up to its nonlinear solve (phase a): what the solve needs and what comes after.
 
     `rng` is the sample's generator in the state the setup left it, so that the finish phase
-    (`finish_sample`) draws what the one-call path draws, in whatever process it runs.
+    (`finish_sample`) draws what the one-call path draws, in whatever process it runs (None
+    for a sample rebuilt from a pack, whose draws are all recorded; see `banet.packs`).
     """
 
     mesh: TetMesh
@@ -149,7 +161,7 @@ class GraspSetup:
     force: np.ndarray
     """(3,) float64 total grasp force, newtons."""
     bcs: BoundaryConditions
-    rng: np.random.Generator
+    rng: np.random.Generator | None
 
 
 @dataclass(frozen=True)
@@ -277,12 +289,21 @@ def finish_sample(
 ) -> dict[str, np.ndarray]:
     """Phase (c): visible region, shown displacement, voxel grids and labels, as the arrays a
     shard stores; `rng` continues the stream `simulate_grasp` / `setup_grasp` used."""
-    grid = GridSpec() if grid is None else grid
-    setup = sim.setup
-    mesh = setup.mesh
+    mesh = sim.setup.mesh
     deformed = mesh.nodes + sim.displacement
     vis_frac = float(rng.uniform(*config.visible_fraction))
     visible = sample_region(mesh, vis_frac, rng, bounds=VISIBLE_BOUNDS, positions=deformed)
+    return sample_arrays(sim, visible, grid)
+
+
+def sample_arrays(
+    sim: SimulatedGrasp, visible: np.ndarray, grid: GridSpec | None = None
+) -> dict[str, np.ndarray]:
+    """The arrays a shard stores for a simulated grasp seen through the `visible` nodes: the
+    simulation's record, the network input (`voxelize`) and the label grid."""
+    grid = GridSpec() if grid is None else grid
+    setup = sim.setup
+    mesh = setup.mesh
     shown = np.where(visible[:, None], sim.displacement, 0.0).astype(np.float32)
     grid_input = voxelize(mesh, shown, visible, grid)
     if not np.isfinite(grid_input).all() or np.abs(grid_input).max() > 6e4:

@@ -38,6 +38,7 @@ def _data_summary(manifest_path: Path) -> dict:
         "samples": sum(s["count"] for s in m["shards"]),
         "dropped": sum(s["dropped"] for s in m["shards"]),
         "config": m["config"],
+        "solver": m.get("solver", "cpu"),
         "manifest_sha256": hashlib.sha256(raw).hexdigest(),
     }
 

@@ -198,7 +198,7 @@ def test_a_killed_worker_fails_the_run_instead_of_hanging(batched):
     from concurrent.futures.process import BrokenProcessPool
 
     if batched:
-        with gen._task_pool(2) as pool:
+        with gen.task_pool(2) as pool:
             with pytest.raises(BrokenProcessPool):
                 pool.submit(print, _KillsItsWorker()).result()
     else:

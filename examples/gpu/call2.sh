@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Call 2: install Warp (CUDA second half + warp-clang for CPU kernels), start the detached
-# data/training pipeline (PIPELINE=0: not), then CPU == CUDA tests and the GPU benchmarks.
+# data/training pipeline (PIPELINE=0: not; call3.sh starts it from a pack), then CPU == CUDA
+# tests and the GPU benchmarks.
 # PIPE_MINUTES: minutes from now by which training must end (the pipeline evaluates after).
 # BENCH=all (default) runs every benchmark; BENCH=env only the vector env (bench_env.sh; the
 # others were measured on 2026-12-14, see the README); BENCH=gen the CPU == CUDA tests, then
@@ -12,12 +13,8 @@ python3 .warp-b/install.py || exit 1
 python3 -c "import lzma, shutil; shutil.copyfileobj(lzma.open('.warp-c/warp-clang.so.xz'), open('/tmp/warp/site/warp/bin/warp-clang.so', 'wb'))" || exit 1
 [ -d .wheels-b ] && python3 -m pip install -q --no-deps --no-index --no-compile --target /tmp/pylib .wheels-b/*.whl
 python3 -c "import warp as wp; wp.init(); print('warp', wp.__version__, 'cpu', wp.is_cpu_available(), wp.get_cuda_devices())"
-rm -rf /tmp/proj && mkdir -p /tmp/proj && cp -r banet dissect_env robots agents examples tests pyproject.toml /tmp/proj/
 if [ "${PIPELINE:-1}" != 0 ]; then
-  export PIPE_DEADLINE=$(python3 -c "import time; print(int(time.time() + 60 * float('${PIPE_MINUTES:-19}')))") || exit 1
-  # nice: the machine's own agent (transfers, the next call) keeps a share of the 16 cores.
-  (cd /tmp/proj && GEN_WORKERS=${GEN_WORKERS:-13} setsid nohup nice -n 10 bash examples/gpu/pipeline.sh > /tmp/pipeline.log 2>&1 < /dev/null &)
-  log "pipeline started, training ends by $(date -d @$PIPE_DEADLINE +%T)"
+  source "$(dirname "$0")/start_pipeline.sh" || exit 1
 fi
 T0=$(date +%s)
 # Runs a benchmark only while the call has time left (the call must end within its 10 minutes).
@@ -26,10 +23,7 @@ if [ "${BENCH:-all}" = none ]; then
   sleep 5; source "$(dirname "$0")/collect.sh"
   exit 0
 fi
-cuda_tests() {
-  log "CPU == CUDA tests"
-  step 150 python3 -m pytest -q -p no:cacheprovider tests/test_cuda.py tests/test_sim_batch.py::test_cpu_equals_cuda tests/test_sensing.py::test_cuda_gives_the_cpu_results 2>&1 | tail -15 | tee "$OUT/cuda_tests.txt"
-}
+cuda_tests() { log "CPU == CUDA tests"; step 150 bash "$(dirname "$0")/cuda_tests.sh"; }
 if [ "${BENCH:-all}" = gen ]; then
   cuda_tests
   GEN_DEVICE=${GEN_DEVICE:-cuda} GEN_BATCH=${GEN_BATCH:-256} GEN_LIMIT=$(( ${CALL_SECONDS:-590} - 20 - $(date +%s) + T_CALL )) \

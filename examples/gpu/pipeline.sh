@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
-# Runs detached (setsid, started by call2.sh) across calls 2-4 on one warm GPU machine:
-# the training and test sets, a one-cycle schedule sized to the time left, training, evaluation.
+# Runs detached (setsid, started by start_pipeline.sh) across the calls on one warm GPU machine:
+# the training set (generated, or unpacked from TRAIN_PACK) and the test set, a one-cycle
+# schedule sized to the time left, training, evaluation.
 # Reads PIPE_DEADLINE (unix time by which training must end) and GEN_WORKERS; writes /tmp/pipe/
 # (logs, state) and $RUN (checkpoints); collect.sh copies what matters to $OUT in each call.
 # TRAIN_ARGS (for example "--lr 1e-2") are passed on to `banet train`, GEN_ARGS (for example
@@ -15,8 +16,13 @@ train_set() {
   python3 -m banet.cli generate --num-samples ${NUM_TRAIN:-5000} --out $dir --seed 1 \
     --workers ${GEN_WORKERS:-13} --no-progress "$@" > $P/generate_train.txt 2>&1
 }
-state "training set ${GEN_ARGS:-}"
-if ! train_set $DATA/train ${GEN_ARGS:-}; then
+if [ -n "${TRAIN_PACK:-}" ]; then
+  # A pack made on a CPU machine (`banet pack`, see call3.sh): rebuild the shards, no solves.
+  state "training set from $TRAIN_PACK"
+  python3 -m banet.cli unpack $TRAIN_PACK --out $DATA/train --workers ${GEN_WORKERS:-13} \
+    --no-progress > $P/unpack_train.txt 2>&1 || { state "failed: unpack"; exit 1; }
+  state "$(tail -1 $P/unpack_train.txt)"
+elif state "training set ${GEN_ARGS:-}" && ! train_set $DATA/train ${GEN_ARGS:-}; then
   # A GEN_ARGS path that fails (say the batched CUDA one) falls back to the per-sample path, in
   # a fresh folder: its samples differ by rounding, so they must not resume the other's shards.
   [ -n "${GEN_ARGS:-}" ] || { state "failed: training set"; exit 1; }
@@ -36,7 +42,8 @@ fi
 cp $DATA/train/manifest.json $P/train_manifest.json
 # RESUME_FROM: a folder with an earlier machine's last.pt, its optimizer file, config.json and
 # log.csv (collect.sh brings them back under $OUT/run): continue that run, whose epoch count
-# (and so its one-cycle schedule) is fixed by its config, on the regenerated training set.
+# (and so its one-cycle schedule) is fixed by its config, on the regenerated (or unpacked)
+# training set.
 RESUME=
 if [ -n "${RESUME_FROM:-}" ] && [ -f "$RESUME_FROM/last.pt" ]; then
   mkdir -p $RUN && cp $RESUME_FROM/* $RUN/

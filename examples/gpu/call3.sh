@@ -1,0 +1,12 @@
+#!/usr/bin/env bash
+# Call 3, after call 1 and call 2 with PIPELINE=0 BENCH=none (Warp installed, nothing started):
+# start the pipeline on the training set of a pack made on a CPU machine (TRAIN_PACK, from
+# `banet pack`; about 30 MB for 5000 samples, so it cannot ride with Warp's halves), which the
+# GPU machine rebuilds in about a minute instead of simulating it for eight. Then the CPU ==
+# CUDA tests (CUDA_TESTS=0: not) and a wait like wait.sh (WAIT_SECONDS).
+source "$(dirname "$0")/common.sh"
+[ -f "${TRAIN_PACK:-}" ] || { echo "TRAIN_PACK: expected a pack file, got '${TRAIN_PACK:-}'"; exit 1; }
+python3 -c "import warp" 2>/dev/null || { echo "Warp is not installed here: run calls 1 and 2 first"; exit 1; }
+source "$(dirname "$0")/start_pipeline.sh" || exit 1
+[ "${CUDA_TESTS:-1}" != 0 ] && timeout 200 bash "$(dirname "$0")/cuda_tests.sh"
+bash "$(dirname "$0")/wait.sh"

@@ -1,0 +1,148 @@
+"""Dataset packs: a dataset as its draws and solutions, rebuilt by `banet unpack`."""
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+import banet.generate as gen
+from banet.cli import main
+from banet.data import open_dataset
+from banet.packs import dequantize, pack_dataset, quantize, read_pack, unpack_dataset
+from banet.samples import SampleConfig
+from banet.shards import Manifest
+from dissect_env.tissue import TissueConfig
+
+# Small tissues solve fast; a wide keep-out around the attachments makes some attempts fail
+# (seed 11: attempts 0, 1, 4 and 6), so that both shards hold dropped attempts and the pack has
+# to find each sample's attempt.
+DROPPY = SampleConfig(
+    tissue=dataclasses.replace(TissueConfig(), radius=(0.016, 0.02), thickness=(0.006, 0.01)),
+    min_attached_distance=0.02,
+)
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    out = tmp_path_factory.mktemp("ds")
+    gen.generate(out, 4, seed=11, config=DROPPY, shard_size=2, progress=False)
+    return out
+
+
+@pytest.fixture(scope="module")
+def packed(dataset, tmp_path_factory):
+    path = tmp_path_factory.mktemp("pack") / "train.npz"
+    summary = pack_dataset(dataset, path, progress=False)
+    return path, summary
+
+
+def _all_samples(path):
+    ds = open_dataset(path)
+    return [ds.raw(i) for i in range(len(ds))]
+
+
+def test_the_fixture_has_dropped_attempts(dataset):
+    manifest = Manifest.load(dataset)
+    assert [s.dropped for s in manifest.shards] == [2, 2]
+
+
+def test_quantize_round_trip():
+    rng = np.random.default_rng(0)
+    u = rng.normal(scale=0.03, size=(500, 3)).astype(np.float32)
+    q, scale = quantize(u)
+    assert q.dtype == np.int16 and np.abs(q).max() == 32767
+    assert np.abs(dequantize(q, scale) - u).max() <= 0.5 * scale + 1e-9
+    q0, s0 = quantize(np.zeros((4, 3), np.float32))
+    assert s0 == 1.0 and not dequantize(q0, s0).any()
+
+
+def test_sample_config_survives_json():
+    config = dataclasses.replace(DROPPY, young=(4e3, 5e3))
+    again = SampleConfig.from_dict(json.loads(json.dumps(config.to_dict())))
+    assert again == config
+
+
+def test_pack_finds_attempts_and_is_small(dataset, packed):
+    path, summary = packed
+    assert (summary.samples, summary.shards) == (4, 2)
+    manifest, shards = read_pack(path)
+    assert manifest == Manifest.load(dataset)
+    assert [[int(r["attempt"]) for r in shard] for shard in shards] == [[2, 3], [5, 7]]
+    dataset_bytes = sum(f.stat().st_size for f in dataset.glob("shard-*.zip"))
+    assert summary.bytes < dataset_bytes / 20
+
+
+def test_unpack_rebuilds_the_dataset(dataset, packed, tmp_path):
+    summary = unpack_dataset(packed[0], tmp_path, progress=False)
+    assert (summary.count, summary.identical, summary.resimulated, summary.dropped) == (4, 4, 0, 0)
+    src, out = Manifest.load(dataset), Manifest.load(tmp_path)
+    assert out.solver == "cpu+pack"
+    strip = [dataclasses.replace(s, sha256="") for s in src.shards]
+    assert [dataclasses.replace(s, sha256="") for s in out.shards] == strip
+    for a, b in zip(_all_samples(dataset), _all_samples(tmp_path), strict=True):
+        assert a.keys() == b.keys()
+        for name in a:
+            assert a[name].dtype == b[name].dtype and a[name].shape == b[name].shape, name
+            if name == "displacement":
+                step = np.abs(a[name]).max() / 32767
+                assert np.abs(a[name] - b[name]).max() <= 0.5 * step + 1e-9
+            elif name == "input":
+                diff = np.abs(a[name].astype(np.float32) - b[name].astype(np.float32))
+                assert np.array_equal(a[name][0], b[name][0])  # the SDF channel is exact
+                assert diff.max() <= 1e-4 and (diff == 0).mean() > 0.99
+            else:
+                assert np.array_equal(a[name], b[name]), name
+
+
+def test_unpack_resumes_where_it_stopped(packed, tmp_path):
+    clean, resumed = tmp_path / "clean", tmp_path / "resumed"
+    unpack_dataset(packed[0], clean, progress=False)
+    unpack_dataset(packed[0], resumed, progress=False)
+    manifest = Manifest.load(resumed)
+    manifest.shards = manifest.shards[:1]  # as if stopped after the first shard
+    manifest.save(resumed)
+    (resumed / "shard-00001.zip").unlink()
+    summary = unpack_dataset(packed[0], resumed, progress=False)
+    assert summary.count == 4 and summary.identical == 2
+    assert Manifest.load(resumed) == Manifest.load(clean)
+
+
+def test_a_tissue_that_does_not_replay_is_simulated_again(dataset, packed, tmp_path):
+    with np.load(packed[0]) as z:
+        columns = {name: z[name] for name in z.files}
+    columns["tets_digest"][1] ^= 1  # as if this machine meshed sample 1 differently
+    bad = tmp_path / "bad.npz"
+    np.savez_compressed(bad, **columns)
+    summary = unpack_dataset(bad, tmp_path / "out", progress=False)
+    assert (summary.identical, summary.resimulated, summary.dropped) == (3, 1, 0)
+    # simulated again on the machine that made it: every byte of the original sample
+    original, rebuilt = _all_samples(dataset)[1], _all_samples(tmp_path / "out")[1]
+    for name in original:
+        assert np.array_equal(original[name], rebuilt[name]), name
+
+
+def test_bad_input_is_refused(dataset, packed, tmp_path):
+    junk = tmp_path / "junk.npz"
+    junk.write_bytes(b"not a zip file")
+    with pytest.raises(ValueError, match=r"pack: .* not a readable pack"):
+        unpack_dataset(junk, tmp_path / "a", progress=False)
+    with pytest.raises(FileNotFoundError, match="pack: no file"):
+        unpack_dataset(tmp_path / "missing.npz", tmp_path / "a", progress=False)
+    with pytest.raises(ValueError, match=r"out: .* holds another dataset"):
+        unpack_dataset(packed[0], dataset, progress=False)
+    with pytest.raises(ValueError, match="workers"):
+        pack_dataset(dataset, tmp_path / "p.npz", workers=0)
+    rebuilt = tmp_path / "rebuilt"
+    unpack_dataset(packed[0], rebuilt, progress=False)
+    with pytest.raises(ValueError, match="solved with 'cpu\\+pack'"):
+        gen.generate(rebuilt, 6, seed=11, config=DROPPY, shard_size=2, progress=False)
+
+
+def test_cli_pack_and_unpack(dataset, tmp_path, capsys):
+    pack = tmp_path / "p.npz"
+    assert main(["pack", str(dataset), "--out", str(pack), "--no-progress"]) == 0
+    assert "packed 4 samples of 2 shards" in capsys.readouterr().out
+    assert main(["unpack", str(pack), "--out", str(tmp_path / "d"), "--no-progress"]) == 0
+    assert "4 replayed identically" in capsys.readouterr().out
+    assert main(["unpack", str(tmp_path / "none.npz"), "--out", str(tmp_path / "e")]) == 2
