@@ -260,6 +260,14 @@ def _run_unpack(args: argparse.Namespace) -> int:
         args.pack, args.out, workers=args.workers, progress=not args.no_progress
     )
     print(format_unpack(summary))
+    if summary.resimulated or summary.dropped:
+        print(
+            f"banet unpack: warning: {summary.resimulated + summary.dropped} tissues did not "
+            f"replay on this machine ({summary.resimulated} simulated again, "
+            f"{summary.dropped} dropped; a dropped sample shifts the position-based "
+            f"train/validation split)",
+            file=sys.stderr,
+        )
     return 0
 
 

@@ -50,8 +50,10 @@ from dissect_env.tissue import MeshError, TetMesh, TissueConfig, generate_tissue
 
 PACK_VERSION = 1
 NODE_TOLERANCE = 1e-6
-"""Metres: a replayed tissue whose node centroid and spread differ from the packed one's by
-less than this (same connectivity) counts as the same tissue, rounded differently."""
+"""Metres: a replayed tissue with the packed one's connectivity whose node centroid, spread and
+`NODE_PROJECTIONS` random unit projections of all coordinates differ from the packed ones by
+less than this counts as the same tissue, rounded differently (by another machine's NumPy)."""
+NODE_PROJECTIONS = 16
 
 KEPT = (
     "attached",
@@ -130,9 +132,13 @@ def _nodes_digest(nodes: np.ndarray) -> np.ndarray:
 
 
 def _moments(nodes: np.ndarray) -> np.ndarray:
-    """(6,) float64: centroid and per-axis standard deviation of the nodes, metres."""
+    """(6 + NODE_PROJECTIONS,) float64, metres: the nodes' centroid, per-axis spread and
+    projections of all their coordinates on fixed random unit vectors (so that a change of
+    the whole mesh or of a few nodes both show; an exact comparison is the digest's job)."""
     x = np.asarray(nodes, dtype=np.float64)
-    return np.concatenate([x.mean(axis=0), x.std(axis=0)])
+    w = np.random.default_rng(x.shape[0]).normal(size=(NODE_PROJECTIONS, x.size))
+    w /= np.linalg.norm(w, axis=1, keepdims=True)
+    return np.concatenate([x.mean(axis=0), x.std(axis=0), w @ x.reshape(-1)])
 
 
 def _record(sample: dict, attempt: int) -> dict[str, np.ndarray]:
@@ -245,6 +251,8 @@ _READ = ("nodes", "tets", "displacement", *KEPT)
 
 def _pack_shard(args: tuple[str, ShardInfo, int, TissueConfig]) -> list[dict[str, np.ndarray]]:
     path, info, seed, tissue = args
+    if not Path(path).is_file() or file_sha256(path) != info.sha256:
+        raise ValueError(f"data: shard {info.file} is missing or corrupt")
     reader = ShardReader(path)
     try:
         samples = [reader.read(k, _READ) for k in range(reader.count)]
@@ -293,9 +301,11 @@ def pack_dataset(
     if workers < 1:
         raise ValueError(f"workers: expected at least 1, got {workers}")
     data = Path(data)
+    if not (data / "manifest.json").is_file():
+        raise FileNotFoundError(f"data: no manifest.json in {data} (not a dataset?)")
     manifest = Manifest.load(data)
-    if not manifest.shards:
-        raise ValueError(f"data: {data} has no finished shard to pack")
+    if manifest.count == 0:
+        raise ValueError(f"data: {data} has no finished sample to pack")
     tissue = SampleConfig.from_dict(manifest.config).tissue
     start = time.perf_counter()
     records: list[dict[str, np.ndarray]] = []
@@ -319,32 +329,53 @@ def pack_dataset(
 
 
 # ------------------------------------------------------------------------------- unpack
+_RECORD_COLUMNS = (
+    *KEPT,
+    "attempt",
+    "num_nodes",
+    "tets_digest",
+    "nodes_digest",
+    "node_moments",
+    "displacement_q",
+    "displacement_scale",
+)
+
+
 def read_pack(path: str | os.PathLike) -> tuple[Manifest, list[list[dict[str, np.ndarray]]]]:
     """The source dataset's manifest and, per shard, its sample records."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"pack: no file {path}")
     try:
-        with np.load(path, allow_pickle=False) as z:
+        z = np.load(path, allow_pickle=False)
+        if not isinstance(z, np.lib.npyio.NpzFile):
+            raise ValueError("one array, not an archive of columns")
+        with z:
             columns = {name: z[name] for name in z.files}
     except (zipfile.BadZipFile, OSError, ValueError, EOFError) as exc:
         raise ValueError(f"pack: {path} is not a readable pack ({exc})") from None
     try:
         head = json.loads(columns.pop("header").tobytes())
-        version = head["pack_version"]
-        raw = head["manifest"]
-    except (KeyError, ValueError) as exc:
-        raise ValueError(f"pack: {path} has no pack header ({exc})") from None
-    if version != PACK_VERSION:
-        raise ValueError(f"pack: {path} is pack version {version}, expected {PACK_VERSION}")
-    if raw.get("schema_version") != SCHEMA_VERSION:
-        raise ValueError(
-            f"pack: {path} holds dataset schema {raw.get('schema_version')}, expected "
-            f"{SCHEMA_VERSION}"
-        )
-    raw["shards"] = [ShardInfo(**s) for s in raw["shards"]]
-    manifest = Manifest(**raw)
-    records = _decode(columns, manifest.count)
+        version, raw = head["pack_version"], head["manifest"]
+        if version != PACK_VERSION:
+            raise ValueError(f"pack version {version}, expected {PACK_VERSION}")
+        if raw.get("schema_version") != SCHEMA_VERSION:
+            raise ValueError(
+                f"dataset schema {raw.get('schema_version')}, expected {SCHEMA_VERSION}"
+            )
+        raw["shards"] = [ShardInfo(**s) for s in raw["shards"]]
+        manifest = Manifest(**raw)
+        SampleConfig.from_dict(manifest.config)
+        missing = [
+            n for n in (*_RECORD_COLUMNS, *(f"{r}.lengths" for r in _RAGGED)) if n not in columns
+        ]
+        if missing:
+            raise ValueError(f"no column {', '.join(missing)}")
+        if any(np.ndim(columns[n]) < 1 for n in columns):
+            raise ValueError("a column is not an array of rows")
+        records = _decode(columns, manifest.count)
+    except (KeyError, TypeError, AttributeError, ValueError) as exc:
+        raise ValueError(f"pack: {path} is not a valid pack ({exc})") from None
     bounds = np.cumsum([0] + [s.count for s in manifest.shards])
     return manifest, [records[a:b] for a, b in itertools.pairwise(bounds)]
 
@@ -380,14 +411,20 @@ def _resumable(out: Path, source: Manifest) -> Manifest:
         source.config,
         solver,
     )
-    if not same or any(
-        (d.file, d.first_attempt) != (s.file, s.first_attempt)
-        for d, s in zip(done.shards, source.shards, strict=False)
+    if (
+        not same
+        or len(done.shards) > len(source.shards)
+        or any(
+            (d.file, d.first_attempt) != (s.file, s.first_attempt)
+            for d, s in zip(done.shards, source.shards, strict=False)
+        )
     ):
         raise ValueError(f"out: {out} holds another dataset; use another directory")
     for info in done.shards:
-        if file_sha256(out / info.file) != info.sha256:
+        path = out / info.file
+        if not path.is_file() or file_sha256(path) != info.sha256:
             raise ValueError(f"out: shard {info.file} is missing or corrupt")
+    done.num_samples = source.num_samples
     return done
 
 
@@ -444,7 +481,7 @@ def format_unpack(summary: UnpackSummary) -> str:
     """The line `banet unpack` prints."""
     return (
         f"samples: {summary.count} in the dataset; this run: {summary.identical} replayed "
-        f"identically, {summary.close} within {NODE_TOLERANCE * 1e6:.0f} um, "
-        f"{summary.resimulated} simulated again, {summary.dropped} dropped; "
-        f"{summary.seconds:.1f} s"
+        f"identically, {summary.close} with rounding differences (below "
+        f"{NODE_TOLERANCE * 1e6:.0f} um), {summary.resimulated} simulated again, "
+        f"{summary.dropped} dropped; {summary.seconds:.1f} s"
     )

@@ -9,10 +9,18 @@ import pytest
 import banet.generate as gen
 from banet.cli import main
 from banet.data import open_dataset
-from banet.packs import dequantize, pack_dataset, quantize, read_pack, unpack_dataset
-from banet.samples import SampleConfig
+from banet.packs import (
+    _record,
+    _replay_quality,
+    dequantize,
+    pack_dataset,
+    quantize,
+    read_pack,
+    unpack_dataset,
+)
+from banet.samples import SampleConfig, sample_rng
 from banet.shards import Manifest
-from dissect_env.tissue import TissueConfig
+from dissect_env.tissue import TetMesh, TissueConfig, generate_tissue
 
 # Small tissues solve fast; a wide keep-out around the attachments makes some attempts fail
 # (seed 11: attempts 0, 1, 4 and 6), so that both shards hold dropped attempts and the pack has
@@ -122,11 +130,50 @@ def test_a_tissue_that_does_not_replay_is_simulated_again(dataset, packed, tmp_p
         assert np.array_equal(original[name], rebuilt[name]), name
 
 
+def test_replay_check_tells_rounding_from_a_different_tissue():
+    mesh = generate_tissue(DROPPY.tissue, sample_rng(11, 2))
+    sample = {"nodes": mesh.nodes, "tets": mesh.tets, "displacement": np.zeros_like(mesh.nodes)}
+    sample.update({k: np.zeros(1) for k in ("attached", "visible", "grasped")})
+    rec = _record({**sample, **{k: np.float32(0) for k in _SCALARS}}, 2)
+    assert _replay_quality(mesh, rec) == "identical"
+    rounded = np.nextafter(mesh.nodes, np.float32(1))  # one float32 step on every coordinate
+    assert _replay_quality(TetMesh.from_arrays(rounded, mesh.tets), rec) == "close"
+    for shift in (1e-3, 5e-5):  # one node moved: another tissue
+        moved = mesh.nodes.copy()
+        moved[len(moved) // 2, 0] += shift
+        assert _replay_quality(TetMesh.from_arrays(moved, mesh.tets), rec) is None
+    assert _replay_quality(None, rec) is None
+
+
+_SCALARS = (
+    "grasp_center",
+    "grasp_force",
+    "young",
+    "poisson",
+    "material_model",
+    "converged",
+    "newton_iterations",
+    "linear_iterations",
+    "residual",
+)
+
+
 def test_bad_input_is_refused(dataset, packed, tmp_path):
     junk = tmp_path / "junk.npz"
     junk.write_bytes(b"not a zip file")
     with pytest.raises(ValueError, match=r"pack: .* not a readable pack"):
         unpack_dataset(junk, tmp_path / "a", progress=False)
+    one = tmp_path / "one.npy"
+    np.save(one, np.zeros(3))
+    with pytest.raises(ValueError, match=r"pack: .* not a readable pack"):
+        unpack_dataset(one, tmp_path / "a", progress=False)
+    with np.load(packed[0]) as z:
+        columns = {name: z[name] for name in z.files if name != "displacement_q"}
+    np.savez(tmp_path / "short.npz", **columns)
+    with pytest.raises(ValueError, match=r"not a valid pack \(no column displacement_q"):
+        unpack_dataset(tmp_path / "short.npz", tmp_path / "a", progress=False)
+    with pytest.raises(FileNotFoundError, match=r"data: no manifest\.json"):
+        pack_dataset(tmp_path / "nothing", tmp_path / "p.npz")
     with pytest.raises(FileNotFoundError, match="pack: no file"):
         unpack_dataset(tmp_path / "missing.npz", tmp_path / "a", progress=False)
     with pytest.raises(ValueError, match=r"out: .* holds another dataset"):
@@ -137,6 +184,19 @@ def test_bad_input_is_refused(dataset, packed, tmp_path):
     unpack_dataset(packed[0], rebuilt, progress=False)
     with pytest.raises(ValueError, match="solved with 'cpu\\+pack'"):
         gen.generate(rebuilt, 6, seed=11, config=DROPPY, shard_size=2, progress=False)
+    # a pack of the first shard only does not resume into the two-shard rebuild
+    first = tmp_path / "first"
+    first.mkdir()
+    manifest = Manifest.load(dataset)
+    manifest.shards = manifest.shards[:1]
+    manifest.save(first)
+    (first / "shard-00000.zip").write_bytes((dataset / "shard-00000.zip").read_bytes())
+    pack_dataset(first, tmp_path / "first.npz", progress=False)
+    with pytest.raises(ValueError, match=r"out: .* holds another dataset"):
+        unpack_dataset(tmp_path / "first.npz", rebuilt, progress=False)
+    (first / "shard-00000.zip").write_bytes(b"changed")
+    with pytest.raises(ValueError, match=r"data: shard shard-00000\.zip is missing or corrupt"):
+        pack_dataset(first, tmp_path / "again.npz", progress=False)
 
 
 def test_cli_pack_and_unpack(dataset, tmp_path, capsys):

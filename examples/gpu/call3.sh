@@ -7,6 +7,6 @@
 source "$(dirname "$0")/common.sh"
 [ -f "${TRAIN_PACK:-}" ] || { echo "TRAIN_PACK: expected a pack file, got '${TRAIN_PACK:-}'"; exit 1; }
 python3 -c "import warp" 2>/dev/null || { echo "Warp is not installed here: run calls 1 and 2 first"; exit 1; }
-source "$(dirname "$0")/start_pipeline.sh" || exit 1
+source "$(dirname "$0")/start_pipeline.sh" || { echo "the pipeline did not start"; exit 1; }
 [ "${CUDA_TESTS:-1}" != 0 ] && timeout 200 bash "$(dirname "$0")/cuda_tests.sh"
 bash "$(dirname "$0")/wait.sh"

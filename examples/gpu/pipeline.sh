@@ -17,12 +17,14 @@ train_set() {
     --workers ${GEN_WORKERS:-13} --no-progress "$@" > $P/generate_train.txt 2>&1
 }
 if [ -n "${TRAIN_PACK:-}" ]; then
-  # A pack made on a CPU machine (`banet pack`, see call3.sh): rebuild the shards, no solves.
+  # A pack made on a CPU machine (`banet pack`, see call3.sh): rebuild the shards, no solves,
+  # in a folder of their own (a generated set there would refuse them).
+  TRAIN=$DATA/train-pack
   state "training set from $TRAIN_PACK"
-  python3 -m banet.cli unpack $TRAIN_PACK --out $DATA/train --workers ${GEN_WORKERS:-13} \
+  python3 -m banet.cli unpack "$TRAIN_PACK" --out $TRAIN --workers ${GEN_WORKERS:-13} \
     --no-progress > $P/unpack_train.txt 2>&1 || { state "failed: unpack"; exit 1; }
-  state "$(tail -1 $P/unpack_train.txt)"
-elif state "training set ${GEN_ARGS:-}" && ! train_set $DATA/train ${GEN_ARGS:-}; then
+  state "$(grep -E "^samples:|^banet unpack: warning" $P/unpack_train.txt)"
+elif TRAIN=$DATA/train && state "training set ${GEN_ARGS:-}" && ! train_set $TRAIN ${GEN_ARGS:-}; then
   # A GEN_ARGS path that fails (say the batched CUDA one) falls back to the per-sample path, in
   # a fresh folder: its samples differ by rounding, so they must not resume the other's shards.
   [ -n "${GEN_ARGS:-}" ] || { state "failed: training set"; exit 1; }
@@ -39,7 +41,7 @@ if [ "${NUM_TEST:-380}" != 0 ]; then
     --workers ${GEN_WORKERS:-13} --no-progress > $P/generate_test.txt 2>&1 || { state "failed: test set"; exit 1; }
   cp $DATA/test/manifest.json $P/test_manifest.json
 fi
-cp $DATA/train/manifest.json $P/train_manifest.json
+cp $TRAIN/manifest.json $P/train_manifest.json
 # RESUME_FROM: a folder with an earlier machine's last.pt, its optimizer file, config.json and
 # log.csv (collect.sh brings them back under $OUT/run): continue that run, whose epoch count
 # (and so its one-cycle schedule) is fixed by its config, on the regenerated (or unpacked)
@@ -51,11 +53,11 @@ if [ -n "${RESUME_FROM:-}" ] && [ -f "$RESUME_FROM/last.pt" ]; then
   RESUME=--resume
   state "resume $RESUME_FROM: epoch $(tail -1 $RUN/log.csv | cut -d, -f1) of $EPOCHS"
 else
-  EPOCHS=$(python3 examples/gpu/plan_epochs.py --device $DEV --repeats ${PLAN_REPEATS:-12} ${PLAN_ARGS:-} --train $DATA/train --deadline $PIPE_DEADLINE 2>> $P/state)
+  EPOCHS=$(python3 examples/gpu/plan_epochs.py --device $DEV --repeats ${PLAN_REPEATS:-12} ${PLAN_ARGS:-} --train $TRAIN --deadline $PIPE_DEADLINE 2>> $P/state)
 fi
 MINUTES=$(python3 -c "import time; print(round(max(1.0, ($PIPE_DEADLINE - time.time()) / 60), 2))")
 state "train: $EPOCHS epochs, at most $MINUTES minutes"
-python3 -m banet.cli train --data $DATA/train --out $RUN --device $DEV --preload --num-workers 8 \
+python3 -m banet.cli train --data $TRAIN --out $RUN --device $DEV --preload --num-workers 8 \
   --no-deterministic --epochs ${EPOCHS:-40} --max-minutes $MINUTES --no-progress $RESUME ${TRAIN_ARGS:-} > $P/train.txt 2>&1 || state "train exited $?"
 cp $RUN/log.csv $P/ 2>/dev/null
 if [ "${NUM_TEST:-380}" != 0 ]; then
