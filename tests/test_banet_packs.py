@@ -10,6 +10,7 @@ import banet.generate as gen
 from banet.cli import main
 from banet.data import open_dataset
 from banet.packs import (
+    KEPT,
     _record,
     _replay_quality,
     dequantize,
@@ -134,7 +135,7 @@ def test_replay_check_tells_rounding_from_a_different_tissue():
     mesh = generate_tissue(DROPPY.tissue, sample_rng(11, 2))
     sample = {"nodes": mesh.nodes, "tets": mesh.tets, "displacement": np.zeros_like(mesh.nodes)}
     sample.update({k: np.zeros(1) for k in ("attached", "visible", "grasped")})
-    rec = _record({**sample, **{k: np.float32(0) for k in _SCALARS}}, 2)
+    rec = _record({**{k: np.float32(0) for k in KEPT}, **sample}, 2)
     assert _replay_quality(mesh, rec) == "identical"
     rounded = np.nextafter(mesh.nodes, np.float32(1))  # one float32 step on every coordinate
     assert _replay_quality(TetMesh.from_arrays(rounded, mesh.tets), rec) == "close"
@@ -143,19 +144,6 @@ def test_replay_check_tells_rounding_from_a_different_tissue():
         moved[len(moved) // 2, 0] += shift
         assert _replay_quality(TetMesh.from_arrays(moved, mesh.tets), rec) is None
     assert _replay_quality(None, rec) is None
-
-
-_SCALARS = (
-    "grasp_center",
-    "grasp_force",
-    "young",
-    "poisson",
-    "material_model",
-    "converged",
-    "newton_iterations",
-    "linear_iterations",
-    "residual",
-)
 
 
 def test_bad_input_is_refused(dataset, packed, tmp_path):
