@@ -2,7 +2,10 @@
 
 At reset the policy estimates the attached nodes, from BA-Net's per-node probabilities in
 ``info["banet_probabilities"]`` (`dissect_env.wrappers.BANetObservation`) or, as an oracle, from
-the ground truth in ``info["attached"]``. It grasps the top-surface node farthest from them and
+the ground truth in ``info["attached"]``. BA-Net reads attachments off a deformation, and the
+flap at reset is undeformed, so with BA-Net the policy first probes: it grasps where the reset
+estimate points, lifts by `probe_lift`, takes the prediction of that deformed view, puts the
+flap back and releases it, and plans again. It grasps the top-surface node farthest from them and
 moves the tool tip along an arc about the estimated dissection line: the grasp point turns up
 and back about the line point nearest to it, which lifts and peels the flap away from the
 attachments while keeping its distance to them (a straight pull would stretch and tear it).
@@ -41,6 +44,8 @@ class ScriptedConfig:
         arc_step: spacing of the arc's waypoints (one per step when below the env's 5 mm).
         tolerance: distance at which a waypoint counts as reached.
         max_step: the env's largest tip move per step (its `max_step`).
+        probe_lift: with the BA-Net source, the straight lift of the probing grasp whose view
+            the plan is made from (0: plan once, from the reset prediction).
     """
 
     source: str = "auto"
@@ -51,6 +56,7 @@ class ScriptedConfig:
     arc_step: float = 0.004
     tolerance: float = 0.0005
     max_step: float = 0.005
+    probe_lift: float = 0.008
 
     def __post_init__(self) -> None:
         if self.source not in SOURCES:
@@ -60,6 +66,8 @@ class ScriptedConfig:
         for name in ("hover", "arc_angle", "arc_step", "tolerance", "max_step"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name}: expected a positive value, got {getattr(self, name)}")
+        if not self.probe_lift >= 0:
+            raise ValueError(f"probe_lift: expected a length >= 0, got {self.probe_lift}")
 
 
 @dataclass(frozen=True)
@@ -73,11 +81,16 @@ class Plan:
     estimated: np.ndarray
 
 
+def resolved_source(info: dict, config: ScriptedConfig) -> str:
+    """ "banet" or "oracle": the estimate's source for this info (see `ScriptedConfig.source`)."""
+    if config.source == "auto":
+        return "banet" if "banet_probabilities" in info else "oracle"
+    return config.source
+
+
 def estimate_attachments(info: dict, mesh, config: ScriptedConfig) -> np.ndarray:
     """(N,) bool estimated attached surface nodes from the reset info (see `source`)."""
-    source = config.source
-    if source == "auto":
-        source = "banet" if "banet_probabilities" in info else "oracle"
+    source = resolved_source(info, config)
     surface = mesh.surface_mask()
     if source == "oracle":
         if "attached" not in info:
@@ -141,12 +154,37 @@ class ScriptedRetraction:
         """Plan the episode from the reset observation and info (mesh and estimate)."""
         if "mesh" not in info:
             raise ValueError("info: expected the reset info of TissueRetraction (with 'mesh')")
-        mesh = info["mesh"]
-        est = estimate_attachments(info, mesh, self.config)
-        self.plan = plan_retraction(mesh, est, self.config)
+        self._mesh = info["mesh"]
+        est = estimate_attachments(info, self._mesh, self.config)
+        self.plan = plan_retraction(self._mesh, est, self.config)
         self.phase = "approach"
         self._index = 0
+        self._probing = resolved_source(info, self.config) == "banet" and self.config.probe_lift > 0
+        self._lift_steps = 0
         return self.plan
+
+    def _probe(self, tip: np.ndarray, info: dict) -> np.ndarray | None:
+        """The probing grasp's actions (lift, re-plan from the deformed view, lower, release);
+        None once it is over and the new plan starts."""
+        cfg, plan = self.config, self.plan
+        if self.phase == "probe_lift":
+            top = plan.grasp_point + np.array([0.0, 0.0, cfg.probe_lift])
+            self._lift_steps += 1
+            # (a lift the robot cannot finish, clipped by its IK, ends after twice its steps)
+            budget = 2 * math.ceil(cfg.probe_lift / cfg.max_step) + 2
+            if np.linalg.norm(top - tip) > cfg.tolerance and self._lift_steps <= budget:
+                return self._toward(tip, top, 1.0)
+            self._rest_point = plan.grasp_point
+            self.plan = plan_retraction(
+                self._mesh, estimate_attachments(info, self._mesh, cfg), cfg
+            )
+            self.phase = "probe_lower"
+        if self.phase == "probe_lower":
+            if np.linalg.norm(self._rest_point - tip) > cfg.tolerance:
+                return self._toward(tip, self._rest_point, 1.0)
+            self.phase, self._probing = "approach", False
+            return np.array([0.0, 0.0, 0.0, -1.0], dtype=np.float32)
+        return None
 
     def _toward(self, tip: np.ndarray, target: np.ndarray, jaw: float) -> np.ndarray:
         move = (target - tip) / self.config.max_step
@@ -178,10 +216,15 @@ class ScriptedRetraction:
             return np.array([0.0, 0.0, 0.0, 1.0], dtype=np.float32)
         if self.phase == "check":
             if obs["grasped"][0] > 0.5:
-                self.phase = "retract"
+                self.phase = "probe_lift" if self._probing else "retract"
             else:  # missed: open, hover again and retry
                 self.phase = "approach"
                 return np.array([0.0, 0.0, 0.0, -1.0], dtype=np.float32)
+        if self.phase.startswith("probe"):
+            action = self._probe(tip, info)
+            if action is not None:
+                return action
+            return self._toward(tip, self.plan.grasp_point + np.array([0.0, 0.0, cfg.hover]), -1.0)
         if self.phase == "retract":
             if not info.get("solver_converged", True):
                 self._index += 1  # that waypoint could not be solved: aim at the next one

@@ -66,3 +66,67 @@ def test_vector_policy_rejects_a_bad_num_envs():
     for bad in (0, -1, 2.0, True):
         with pytest.raises(ValueError, match="num_envs"):
             ScriptedVectorPolicy(bad)
+
+
+class _StagedPrediction:
+    """Env stand-in for BANetObservation: no evidence at reset (the undeformed view; the policy
+    falls back to the most likely nodes, here arbitrary ones) and the true attachments after
+    every step (a deformed one)."""
+
+    def __init__(self, env):
+        self.env = env
+
+    def reset(self, seed):
+        obs, info = self.env.reset(seed=seed)
+        self.truth = np.asarray(info["attached"], np.float32)
+        return obs, dict(info, banet_probabilities=np.zeros_like(self.truth))
+
+    def step(self, action):
+        obs, reward, term, trunc, info = self.env.step(action)
+        return obs, reward, term, trunc, dict(info, banet_probabilities=self.truth)
+
+
+def test_banet_policy_probes_then_plans_from_the_deformed_view():
+    env = _StagedPrediction(TissueRetractionEnv())
+    obs, info = env.reset(seed=1)  # (where the arbitrary probe grasp does no damage)
+    cfg = ScriptedConfig(source="banet", probe_lift=0.008)
+    policy = ScriptedRetraction(cfg)
+    first = policy.reset(obs, info)
+    mesh = info["mesh"]
+    truth_plan = plan_retraction(
+        mesh, estimate_attachments(dict(info, banet_probabilities=env.truth), mesh, cfg), cfg
+    )
+    assert first.grasp_node != truth_plan.grasp_node  # the reset estimate was wrong
+    phases, top, released = [], -np.inf, False
+    for _ in range(80):
+        action = policy.act(obs, info)
+        if policy.phase == "approach" and phases and phases[-1] == "probe_lower":
+            released = action[3] < 0
+        phases.append(policy.phase)
+        obs, _, term, trunc, info = env.step(action)
+        if policy.phase == "probe_lift":
+            top = max(top, float(obs["tool_tip"][2]))
+        if policy.phase == "retract" or term or trunc:
+            break
+    assert "probe_lift" in phases and "probe_lower" in phases and released
+    assert top >= first.grasp_point[2] + cfg.probe_lift - 2 * cfg.tolerance
+    assert policy.phase == "retract" and policy.plan.grasp_node == truth_plan.grasp_node
+
+
+def test_oracle_policy_and_zero_probe_lift_do_not_probe():
+    env = TissueRetractionEnv()
+    obs, info = env.reset(seed=0)
+    info = dict(info, banet_probabilities=np.asarray(info["attached"], np.float32))
+    for cfg in (ScriptedConfig(source="oracle"), ScriptedConfig(source="banet", probe_lift=0.0)):
+        policy = ScriptedRetraction(cfg)
+        policy.reset(obs, info)
+        o, i = obs, info
+        for _ in range(40):
+            o, _, term, trunc, i = env.step(policy.act(o, i))
+            assert not policy.phase.startswith("probe")
+            if term or trunc:
+                break
+        obs, info = env.reset(seed=0)
+        info = dict(info, banet_probabilities=np.asarray(info["attached"], np.float32))
+    with pytest.raises(ValueError, match="probe_lift"):
+        ScriptedConfig(probe_lift=-0.001)
