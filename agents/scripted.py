@@ -56,7 +56,7 @@ class ScriptedConfig:
     arc_step: float = 0.004
     tolerance: float = 0.0005
     max_step: float = 0.005
-    probe_lift: float = 0.008
+    probe_lift: float = 0.005
 
     def __post_init__(self) -> None:
         if self.source not in SOURCES:
