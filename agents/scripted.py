@@ -5,10 +5,11 @@ At reset the policy estimates the attached nodes, from BA-Net's per-node probabi
 the ground truth in ``info["attached"]``. BA-Net reads attachments off a deformation, and the
 flap at reset is undeformed, so with BA-Net the policy first probes: it grasps where the reset
 estimate points, lifts by `probe_lift`, takes the prediction of that deformed view, puts the
-flap back and releases it, and plans again. It grasps the top-surface node farthest from them and
-moves the tool tip along an arc about the estimated dissection line: the grasp point turns up
-and back about the line point nearest to it, which lifts and peels the flap away from the
-attachments while keeping its distance to them (a straight pull would stretch and tear it).
+flap back and releases it, and plans again. The plan grasps the top-surface node farthest from
+the estimated attachments and moves the tool tip along an arc about the estimated dissection
+line: the grasp point turns up and back about the line point nearest to it, which lifts and
+peels the flap away from the attachments while keeping its distance to them (a straight pull
+would stretch and tear it).
 
     policy = ScriptedRetraction()
     obs, info = env.reset(seed=0)
@@ -45,7 +46,9 @@ class ScriptedConfig:
         tolerance: distance at which a waypoint counts as reached.
         max_step: the env's largest tip move per step (its `max_step`).
         probe_lift: with the BA-Net source, the straight lift of the probing grasp whose view
-            the plan is made from (0: plan once, from the reset prediction).
+            the plan is made from (0: plan once, from the reset prediction). It must exceed the
+            wrapper's `min_displacement` (1 mm) for that view to count as deformed; 3 mm did
+            best of 2-15 mm (README), larger probes above an attachment damage the flap.
     """
 
     source: str = "auto"
@@ -56,7 +59,7 @@ class ScriptedConfig:
     arc_step: float = 0.004
     tolerance: float = 0.0005
     max_step: float = 0.005
-    probe_lift: float = 0.005
+    probe_lift: float = 0.003
 
     def __post_init__(self) -> None:
         if self.source not in SOURCES:
