@@ -39,7 +39,7 @@ from banet.samples import (
     setup_grasp,
     solve_grasps,
 )
-from banet.shards import Manifest, ShardInfo, ShardReader, file_sha256, write_shard
+from banet.shards import Manifest, ShardInfo, ShardReader, check_shard, write_shard
 from dissect_env.sim import SolveResult
 from dissect_env.tissue.mesh import boundary_faces
 
@@ -339,9 +339,7 @@ def _open_or_create(
                 f"directory"
             )
         for info in manifest.shards:
-            path = out / info.file
-            if not path.is_file() or file_sha256(path) != info.sha256:
-                raise ValueError(f"out: shard {info.file} is missing or corrupt")
+            check_shard(out, info, "out")
         manifest.num_samples = max(manifest.num_samples, num_samples)
         manifest.solver = solver  # (the same, or nothing solved yet)
         return manifest

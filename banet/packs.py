@@ -7,8 +7,8 @@ rest mesh from `sample_rng(seed, attempt)`), the attached and visible masks, the
 grasp and its force, the solver's statistics and the static displacement, quantized to int16
 with a per-sample scale (at most 1.6 um off at 100 mm). `unpack` regenerates each tissue,
 checks it against the pack's digest and rebuilds the shards (voxel grids and labels) with no
-solve: a 5000-sample training set is about 25 MB instead of 2 GB, and comes back in about a
-fifth of the time it took to generate.
+solve: a 5000-sample training set is about 32 MB instead of 2 GB, and comes back about four
+times faster than it was generated.
 
 Rebuilt samples equal the originals but for the displacement's rounding (and, through it, the
 input grid's displacement channels, stored as float16 anyway). A tissue that does not replay on
@@ -43,7 +43,7 @@ from banet.samples import (
     sample_arrays,
     sample_rng,
 )
-from banet.shards import SCHEMA_VERSION, Manifest, ShardInfo, ShardReader, file_sha256, write_shard
+from banet.shards import SCHEMA_VERSION, Manifest, ShardInfo, ShardReader, check_shard, write_shard
 from dissect_env.fileio import atomic_savez
 from dissect_env.sim import Material, force_grasp
 from dissect_env.tissue import MeshError, TetMesh, TissueConfig, generate_tissue
@@ -72,8 +72,10 @@ KEPT = (
 """Shard fields a pack stores as they are; nodes, tets, displacement, input and label are
 rebuilt."""
 
-_PER_NODE = ("attached", "visible", "displacement_q")
-_RAGGED = (*_PER_NODE, "grasped")
+_RAGGED = ("attached", "visible", "displacement_q", "grasped")
+"""Record fields of varying length (per node, or per grasped node), stored concatenated."""
+_OUTCOMES = ("identical", "close", "resimulated", "dropped")
+"""How a packed sample comes back (`UnpackSummary`'s counts)."""
 _INT16_MAX = 32767
 
 
@@ -141,18 +143,21 @@ def _moments(nodes: np.ndarray) -> np.ndarray:
     return np.concatenate([x.mean(axis=0), x.std(axis=0), w @ x.reshape(-1)])
 
 
+def _fingerprint(nodes: np.ndarray, tets: np.ndarray) -> dict[str, np.ndarray]:
+    """The record fields `_replay_quality` compares a replayed tissue with."""
+    return {
+        "num_nodes": np.int32(nodes.shape[0]),
+        "tets_digest": _tets_digest(tets),
+        "nodes_digest": _nodes_digest(nodes),
+        "node_moments": _moments(nodes),
+    }
+
+
 def _record(sample: dict, attempt: int) -> dict[str, np.ndarray]:
     q, scale = quantize(sample["displacement"])
     rec = {name: np.asarray(sample[name]) for name in KEPT}
-    rec.update(
-        attempt=np.int64(attempt),
-        num_nodes=np.int32(sample["nodes"].shape[0]),
-        tets_digest=_tets_digest(sample["tets"]),
-        nodes_digest=_nodes_digest(sample["nodes"]),
-        node_moments=_moments(sample["nodes"]),
-        displacement_q=q,
-        displacement_scale=np.float64(scale),
-    )
+    rec.update(_fingerprint(sample["nodes"], sample["tets"]))
+    rec.update(attempt=np.int64(attempt), displacement_q=q, displacement_scale=np.float64(scale))
     return rec
 
 
@@ -174,7 +179,7 @@ def _replay_tissue(tissue: TissueConfig, seed: int, attempt: int) -> TetMesh | N
     tissue failed."""
     try:
         return generate_tissue(tissue, sample_rng(seed, attempt))
-    except (MeshError, SampleFailed):
+    except MeshError:
         return None
 
 
@@ -227,12 +232,7 @@ def _shard_attempts(
         return list(range(info.first_attempt, info.end_attempt))
     attempts, cursor = [], info.first_attempt
     for k, sample in enumerate(samples):
-        rec = {
-            "num_nodes": sample["nodes"].shape[0],
-            "tets_digest": _tets_digest(sample["tets"]),
-            "nodes_digest": _nodes_digest(sample["nodes"]),
-            "node_moments": _moments(sample["nodes"]),
-        }
+        rec = _fingerprint(sample["nodes"], sample["tets"])
         while _replay_quality(_replay_tissue(tissue, seed, cursor), rec) is None:
             cursor += 1
             if cursor >= info.end_attempt:
@@ -249,11 +249,10 @@ def _shard_attempts(
 _READ = ("nodes", "tets", "displacement", *KEPT)
 
 
-def _pack_shard(args: tuple[str, ShardInfo, int, TissueConfig]) -> list[dict[str, np.ndarray]]:
-    path, info, seed, tissue = args
-    if not Path(path).is_file() or file_sha256(path) != info.sha256:
-        raise ValueError(f"data: shard {info.file} is missing or corrupt")
-    reader = ShardReader(path)
+def _pack_shard(args: tuple[Path, ShardInfo, int, TissueConfig]) -> list[dict[str, np.ndarray]]:
+    data, info, seed, tissue = args
+    check_shard(data, info, "data")
+    reader = ShardReader(Path(data) / info.file)
     try:
         samples = [reader.read(k, _READ) for k in range(reader.count)]
     finally:
@@ -312,8 +311,7 @@ def pack_dataset(
     bar = tqdm(total=manifest.count, unit="sample", desc="pack", disable=not progress)
     with task_pool(workers) as pool:
         futures = [
-            pool.submit(_pack_shard, (str(data / s.file), s, manifest.seed, tissue))
-            for s in manifest.shards
+            pool.submit(_pack_shard, (data, s, manifest.seed, tissue)) for s in manifest.shards
         ]
         for future in futures:
             shard = future.result()
@@ -384,7 +382,7 @@ def _unpack_shard(args: tuple[str, dict, int, list[dict]]) -> tuple[str, int, di
     """Rebuild and write one shard; (its SHA-256, samples written, how they came back)."""
     path, config_dict, seed, records = args
     config = SampleConfig.from_dict(config_dict)
-    samples, how = [], {"identical": 0, "close": 0, "resimulated": 0, "dropped": 0}
+    samples, how = [], dict.fromkeys(_OUTCOMES, 0)
     for rec in records:
         sample, kind = rebuild_sample(config, seed, rec)
         how[kind] += 1
@@ -421,9 +419,7 @@ def _resumable(out: Path, source: Manifest) -> Manifest:
     ):
         raise ValueError(f"out: {out} holds another dataset; use another directory")
     for info in done.shards:
-        path = out / info.file
-        if not path.is_file() or file_sha256(path) != info.sha256:
-            raise ValueError(f"out: shard {info.file} is missing or corrupt")
+        check_shard(out, info, "out")
     done.num_samples = source.num_samples
     return done
 
@@ -455,7 +451,7 @@ def unpack_dataset(
     manifest.save(out)
     start = time.perf_counter()
     todo = list(zip(source.shards, shards, strict=True))[len(manifest.shards) :]
-    total = {"identical": 0, "close": 0, "resimulated": 0, "dropped": 0}
+    total = dict.fromkeys(_OUTCOMES, 0)
     done = sum(s.count for s in source.shards[: len(manifest.shards)])
     bar = tqdm(total=source.count, initial=done, unit="sample", desc="unpack", disable=not progress)
     tasks = [

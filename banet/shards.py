@@ -116,6 +116,14 @@ def file_sha256(path: str | os.PathLike) -> str:
     return h.hexdigest()
 
 
+def check_shard(directory: str | os.PathLike, info: ShardInfo, argument: str) -> None:
+    """ValueError naming `argument` when the shard `info` lists is missing from `directory` or
+    its bytes do not match the manifest's SHA-256."""
+    path = Path(directory) / info.file
+    if not path.is_file() or file_sha256(path) != info.sha256:
+        raise ValueError(f"{argument}: shard {info.file} is missing or corrupt")
+
+
 class ShardReader:
     """Random access to the samples of one shard, one member at a time."""
 
