@@ -166,9 +166,9 @@ class ScriptedRetraction:
         self._lift_steps = 0
         return self.plan
 
-    def _probe(self, tip: np.ndarray, info: dict) -> np.ndarray | None:
-        """The probing grasp's actions (lift, re-plan from the deformed view, lower, release);
-        None once it is over and the new plan starts."""
+    def _probe(self, tip: np.ndarray, info: dict) -> np.ndarray:
+        """The probing grasp's next action: lift, re-plan from the deformed view, lower, and
+        release (which hands over to the new plan's approach)."""
         cfg, plan = self.config, self.plan
         if self.phase == "probe_lift":
             top = plan.grasp_point + np.array([0.0, 0.0, cfg.probe_lift])
@@ -182,12 +182,10 @@ class ScriptedRetraction:
                 self._mesh, estimate_attachments(info, self._mesh, cfg), cfg
             )
             self.phase = "probe_lower"
-        if self.phase == "probe_lower":
-            if np.linalg.norm(self._rest_point - tip) > cfg.tolerance:
-                return self._toward(tip, self._rest_point, 1.0)
-            self.phase, self._probing = "approach", False
-            return np.array([0.0, 0.0, 0.0, -1.0], dtype=np.float32)
-        return None
+        if np.linalg.norm(self._rest_point - tip) > cfg.tolerance:
+            return self._toward(tip, self._rest_point, 1.0)
+        self.phase, self._probing = "approach", False
+        return np.array([0.0, 0.0, 0.0, -1.0], dtype=np.float32)
 
     def _toward(self, tip: np.ndarray, target: np.ndarray, jaw: float) -> np.ndarray:
         move = (target - tip) / self.config.max_step
@@ -224,10 +222,7 @@ class ScriptedRetraction:
                 self.phase = "approach"
                 return np.array([0.0, 0.0, 0.0, -1.0], dtype=np.float32)
         if self.phase.startswith("probe"):
-            action = self._probe(tip, info)
-            if action is not None:
-                return action
-            return self._toward(tip, self.plan.grasp_point + np.array([0.0, 0.0, cfg.hover]), -1.0)
+            return self._probe(tip, info)
         if self.phase == "retract":
             if not info.get("solver_converged", True):
                 self._index += 1  # that waypoint could not be solved: aim at the next one
