@@ -36,7 +36,7 @@ from torch.utils.data import DataLoader, Dataset
 
 from banet.losses import DiceBCELoss
 from banet.metrics import dice_from_counts, summarize, tpr_from_counts
-from banet.model import UNet, UNetConfig, save_weights
+from banet.model import UNet, UNetConfig, load_weights, save_weights
 from dissect_env.fileio import atomic_write_bytes, atomic_write_text
 
 __all__ = ["CHECKPOINT_FORMAT", "HELP", "LOG_COLUMNS", "TrainConfig", "Trainer"]
@@ -97,6 +97,8 @@ class TrainConfig:
     num_workers: int = 0
     preload: bool = False
     seed: int = 0
+    init_weights: str = ""
+    """Weights to start from (`save_weights` file or checkpoint) instead of a random init."""
 
     def __post_init__(self) -> None:
         if isinstance(self.model, dict):
@@ -157,6 +159,9 @@ HELP = {
     "preload": "read both datasets once into the device's memory (GPU memory on CUDA, about "
     "2.4 MB per 64^3 sample) instead of decoding every sample every epoch",
     "seed": "seed of the initialization, dropout and shuffling",
+    "init_weights": "start from these weights (best.pt or last.pt of an earlier run, or shipped "
+    "weights) instead of a random initialization; the optimizer and the one-cycle schedule start "
+    "afresh (a warm restart). Empty: random",
 }
 
 
@@ -250,6 +255,8 @@ class Trainer:
     # ---- hooks -------------------------------------------------------------------------------
 
     def build_model(self) -> UNet:
+        if self.config.init_weights:
+            return self._initial_weights(self.config.init_weights)
         # Attached cells are about 0.1 % of the grid: starting every voxel at probability 0.5
         # spends the first epochs on BCE pushing all of them down before Dice can act.
         model = UNet(self.config.model)
@@ -506,6 +513,18 @@ class Trainer:
         self.best_dsc = float(state["best_dsc"])
 
     # ---- helpers ----------------------------------------------------------------------------
+
+    def _initial_weights(self, path: str) -> UNet:
+        """The network of ``path``, checked against the configured architecture."""
+        if not Path(path).is_file():
+            raise ValueError(f"init_weights: {path} is not a file")
+        model, _ = load_weights(path)
+        if model.config != self.config.model:
+            raise ValueError(
+                f"init_weights: {path} holds a network of config {model.config}, but the run "
+                f"is configured for {self.config.model}"
+            )
+        return model.train()
 
     @staticmethod
     def _check_dataset(name: str, ds: Dataset, model: UNetConfig) -> None:

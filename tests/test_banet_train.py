@@ -201,3 +201,36 @@ def test_time_budget_pauses_and_resume_finishes(tmp_path):
     assert again.epoch == 3 and [r["epoch"] for r in again.history] == [1, 2, 3]
     with pytest.raises(ValueError, match="max_seconds"):
         again.fit(max_seconds=0)
+
+
+def test_init_weights_warm_starts_a_new_schedule(tmp_path):
+    train, val = SyntheticBlobs(16, 16, seed=0), SyntheticBlobs(8, 16, seed=1)
+    first = Trainer(_config(epochs=2), train, val, tmp_path / "a", progress=False)
+    first.fit()
+    trained, _ = load_weights(tmp_path / "a" / "best.pt")
+    warm = Trainer(
+        _config(epochs=1, lr=1e-3, init_weights=str(tmp_path / "a" / "best.pt")),
+        train,
+        val,
+        tmp_path / "b",
+        progress=False,
+    )
+    for k, v in trained.state_dict().items():
+        assert torch.equal(warm.model.state_dict()[k], v), k
+    # The optimizer and the one-cycle schedule start afresh.
+    assert not warm.optimizer.state
+    assert warm.scheduler.last_epoch == 0 and warm.epoch == 0
+    warm.fit()
+    assert warm.epoch == 1
+    _, extra = load_weights(tmp_path / "b" / "best.pt")
+    assert extra["train_config"]["init_weights"] == str(tmp_path / "a" / "best.pt")
+    with pytest.raises(ValueError, match=r"init_weights: .* is not a file"):
+        Trainer(_config(init_weights=str(tmp_path / "none.pt")), train, val, tmp_path / "c")
+    other = UNetConfig(widths=(4, 8), convs=(1, 1), dropout=0.1)
+    with pytest.raises(ValueError, match=r"init_weights: .* holds a network of config"):
+        Trainer(
+            _config(model=other, init_weights=str(tmp_path / "a" / "best.pt")),
+            train,
+            val,
+            tmp_path / "d",
+        )
