@@ -49,6 +49,13 @@ class ScriptedConfig:
             the plan is made from (0: plan once, from the reset prediction). It must exceed the
             wrapper's `min_displacement` (1 mm) for that view to count as deformed; 3 mm did
             best of 2-15 mm (README), larger probes above an attachment damage the flap.
+        recheck_steps: with the BA-Net source, every this many steps of the retraction the
+            policy plans again from that (larger) deformation, `rechecks` times per episode
+            (0: never). It keeps its grasp and continues along the new plan's arc, unless the
+            new grasp node lies more than `regrasp_distance` from the current one: then it
+            retraces its arc back to the grasp point, releases and grasps anew (at most
+            `regrasps` times per episode).
+        rechecks, regrasps, regrasp_distance: see `recheck_steps`.
     """
 
     source: str = "auto"
@@ -60,6 +67,10 @@ class ScriptedConfig:
     tolerance: float = 0.0005
     max_step: float = 0.005
     probe_lift: float = 0.003
+    recheck_steps: int = 2
+    rechecks: int = 1
+    regrasps: int = 1
+    regrasp_distance: float = 0.008
 
     def __post_init__(self) -> None:
         if self.source not in SOURCES:
@@ -71,6 +82,14 @@ class ScriptedConfig:
                 raise ValueError(f"{name}: expected a positive value, got {getattr(self, name)}")
         if not self.probe_lift >= 0:
             raise ValueError(f"probe_lift: expected a length >= 0, got {self.probe_lift}")
+        for name in ("recheck_steps", "rechecks", "regrasps"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not (isinstance(value, int) and value >= 0):
+                raise ValueError(f"{name}: expected an int >= 0, got {value!r}")
+        if not self.regrasp_distance > 0:
+            raise ValueError(
+                f"regrasp_distance: expected a positive length, got {self.regrasp_distance}"
+            )
 
 
 @dataclass(frozen=True)
@@ -162,8 +181,13 @@ class ScriptedRetraction:
         self.plan = plan_retraction(self._mesh, est, self.config)
         self.phase = "approach"
         self._index = 0
-        self._probing = resolved_source(info, self.config) == "banet" and self.config.probe_lift > 0
+        banet = resolved_source(info, self.config) == "banet"
+        self._probing = banet and self.config.probe_lift > 0
         self._lift_steps = 0
+        self._rechecks = self.config.rechecks if banet and self.config.recheck_steps > 0 else 0
+        self._regrasps = self.config.regrasps
+        self._retract_steps = 0
+        self._retrace: list[np.ndarray] = []
         return self.plan
 
     def _probe(self, tip: np.ndarray, info: dict) -> np.ndarray:
@@ -185,6 +209,38 @@ class ScriptedRetraction:
         if np.linalg.norm(self._rest_point - tip) > cfg.tolerance:
             return self._toward(tip, self._rest_point, 1.0)
         self.phase, self._probing = "approach", False
+        return np.array([0.0, 0.0, 0.0, -1.0], dtype=np.float32)
+
+    def _recheck_plan(self, tip: np.ndarray, info: dict) -> None:
+        """Plan again from the current view (see `ScriptedConfig.recheck_steps`): switch to the
+        new arc from its waypoint nearest the tip, or retrace and regrasp."""
+        self._rechecks -= 1
+        self._retract_steps = 0
+        cfg, plan = self.config, self.plan
+        new = plan_retraction(self._mesh, estimate_attachments(info, self._mesh, cfg), cfg)
+        moved = np.linalg.norm(new.grasp_point - plan.grasp_point) > cfg.regrasp_distance
+        if moved and self._regrasps > 0:
+            self._regrasps -= 1
+            done = plan.waypoints[: self._index]
+            self._retrace = [*done[::-1], plan.grasp_point]
+            self._retrace_budget = 2 * len(self._retrace) + 2  # IK may clip a waypoint
+            self._next_plan = new
+            self.phase = "retrace"
+            return
+        if moved:  # no regrasp left: keep the current arc
+            return
+        self.plan = new
+        self._index = int(np.argmin(np.linalg.norm(new.waypoints - tip, axis=1)))
+
+    def _retrace_step(self, tip: np.ndarray) -> np.ndarray:
+        """Back along the executed arc to the grasp point, then release for the new plan."""
+        cfg = self.config
+        while self._retrace and np.linalg.norm(self._retrace[0] - tip) <= cfg.tolerance:
+            self._retrace.pop(0)
+        self._retrace_budget -= 1
+        if self._retrace and self._retrace_budget >= 0:
+            return self._toward(tip, self._retrace[0], 1.0)
+        self.plan, self._index, self.phase = self._next_plan, 0, "approach"
         return np.array([0.0, 0.0, 0.0, -1.0], dtype=np.float32)
 
     def _toward(self, tip: np.ndarray, target: np.ndarray, jaw: float) -> np.ndarray:
@@ -223,7 +279,15 @@ class ScriptedRetraction:
                 return np.array([0.0, 0.0, 0.0, -1.0], dtype=np.float32)
         if self.phase.startswith("probe"):
             return self._probe(tip, info)
+        if self.phase == "retrace":
+            return self._retrace_step(tip)
         if self.phase == "retract":
+            if self._rechecks > 0 and self._retract_steps >= cfg.recheck_steps:
+                self._recheck_plan(tip, info)
+                if self.phase == "retrace":
+                    return self._retrace_step(tip)
+                plan = self.plan
+            self._retract_steps += 1
             if not info.get("solver_converged", True):
                 self._index += 1  # that waypoint could not be solved: aim at the next one
             while self._index < len(plan.waypoints) and (

@@ -5,7 +5,8 @@ waypoints, each with the jaw state held while moving to it (closed = grasp, open
 The bench
 
 1. builds candidates: from rest, the grasp planner's best grasp points times several peel
-   angles; while grasping, continuations of the peel about the estimated hinge;
+   angles; while grasping, continuations of the peel about the estimated hinge, and regrasps
+   (back to the grasp point, release, and a new grasp point's peel);
 2. simulates each on the twin from its current state and scores it (`score_terms`: predicted
    exposure of the estimated dissection line, predicted strain near the estimated attachments,
    damage) and drops the unreachable ones (IK of every waypoint);
@@ -13,7 +14,9 @@ The bench
    env's robot and grasp, and compares the twin's deformation with the env's after every
    step (AVE, mm, over the visible nodes);
 4. replans, after re-estimating the boundary conditions from the current view, when the AVE
-   passes `ave_threshold` or the twin's predicted strain passes `safety_strain`.
+   passes `ave_threshold` or the twin's predicted strain passes `safety_strain`, and (BA-Net
+   twins) once `estimate_after` steps into the first grasp: BA-Net reads attachments off a
+   deformation, so the twin's first estimate, from the undeformed flap, holds little.
 
 `twin=None` (the "none" baseline) runs the first candidate, unscored and without replanning.
 """
@@ -39,11 +42,13 @@ from agents.twin import DigitalTwin, TwinConfig, twin_error_mm
 
 @dataclass(frozen=True)
 class CandidatePlan:
-    """Tool-tip waypoints (W, 3) with the jaw state (W,) held while moving to each."""
+    """Tool-tip waypoints (W, 3) with the jaw state (W,) held while moving to each; a grasp
+    that misses sends the tool back to waypoint `restart`."""
 
     name: str
     waypoints: np.ndarray
     close: np.ndarray
+    restart: int = 0
 
     def __post_init__(self) -> None:
         w = np.asarray(self.waypoints)
@@ -51,6 +56,8 @@ class CandidatePlan:
             raise ValueError(f"waypoints: expected a finite (W, 3) array, got {w.shape}")
         if np.asarray(self.close).shape != (w.shape[0],):
             raise ValueError(f"close: expected shape ({w.shape[0]},)")
+        if not 0 <= self.restart < w.shape[0]:
+            raise ValueError(f"restart: expected an index in [0, {w.shape[0]}), got {self.restart}")
 
 
 @dataclass(frozen=True)
@@ -76,6 +83,9 @@ class BenchConfig:
         safety_strain: twin strain above which the bench replans.
         max_replans: replans per episode.
         cooldown: steps between two replans.
+        estimate_after: with a BA-Net twin, re-estimate and replan this many steps into the
+            episode's first grasp (0: only on the other triggers); not held by `cooldown`.
+        regrasp: while grasping, also try releasing and grasping anew elsewhere.
         reach_cost: score lost by a plan with an unreachable waypoint.
         grasp: the grasp planner's settings (and the scoring weights).
     """
@@ -89,6 +99,8 @@ class BenchConfig:
     safety_strain: float = 1.6
     max_replans: int = 3
     cooldown: int = 3
+    estimate_after: int = 2
+    regrasp: bool = True
     reach_cost: float = 1.0
     grasp: GraspPlannerConfig = field(default_factory=GraspPlannerConfig)
 
@@ -97,8 +109,8 @@ class BenchConfig:
             raise ValueError("arc_angles, top_grasps: expected angles and an int >= 1")
         if not self.ave_threshold > 0 or not self.safety_strain > 0:
             raise ValueError("ave_threshold, safety_strain: expected positive values")
-        if self.max_replans < 0 or self.cooldown < 0:
-            raise ValueError("max_replans, cooldown: expected values >= 0")
+        if self.max_replans < 0 or self.cooldown < 0 or self.estimate_after < 0:
+            raise ValueError("max_replans, cooldown, estimate_after: expected values >= 0")
 
 
 @dataclass(frozen=True)
@@ -114,7 +126,8 @@ class BenchEpisode:
     """Twin-vs-real AVE after each step while grasping (empty without a twin)."""
     best_exposure: float
     replan_reasons: tuple[str, ...] = ()
-    """Why each replan happened: "discrepancy", "safety" or "exhausted"."""
+    """Why each replan happened: "discrepancy", "safety", "estimate" (the first grasp's view)
+    or "exhausted"."""
 
     @property
     def mean_ave(self) -> float:
@@ -183,9 +196,16 @@ class ReplanningTestBench:
                 )
             back = peel_arc(tip, hinge, -cfg.continue_angles[0], cfg.grasp.arc_step)
             out.append(CandidatePlan("ease", back, np.ones(len(back), bool)))
+            if cfg.regrasp and self.twin_config is not None:
+                out += self._regrasps(env, twin, tip, visible)
             return out
+        return self._grasps(env, twin, visible)
+
+    def _grasps(self, env, twin: DigitalTwin, visible=None) -> list[CandidatePlan]:
+        """From rest: hover, descend, close and peel, for the best grasp points and angles."""
+        cfg = self.config
         if visible is None:
-            visible = base.visibility.visible
+            visible = env.unwrapped.visibility.visible
         if self.twin_config is None:
             ranked = [int(n) for n in grasp_candidates(twin.mesh, twin.estimated, visible, 1)]
         else:
@@ -198,6 +218,26 @@ class ReplanningTestBench:
                 way = np.vstack([hover, point, point, path])
                 close = np.array([False, False, True] + [True] * len(path))
                 out.append(CandidatePlan(f"grasp{node}_arc{math.degrees(a):.0f}", way, close))
+        return out
+
+    def _regrasps(self, env, twin: DigitalTwin, tip: np.ndarray, visible) -> list[CandidatePlan]:
+        """While grasping: straight back to where the grasp began, open there, then one of
+        `_grasps`' plans (a missed new grasp restarts at its hover point)."""
+        start = np.asarray(twin._tip_at_grasp, dtype=np.float64)
+        count = max(1, math.ceil(np.linalg.norm(start - tip) / self.config.grasp.arc_step))
+        back = tip + (start - tip) * (np.arange(1, count + 1) / count)[:, None]
+        head = np.vstack([back, start])
+        shut = np.array([True] * count + [False])
+        out = []
+        for plan in self._grasps(env, twin, visible):
+            out.append(
+                CandidatePlan(
+                    f"re{plan.name}",
+                    np.vstack([head, plan.waypoints]),
+                    np.concatenate([shut, plan.close]),
+                    restart=len(head),
+                )
+            )
         return out
 
     # ------------------------------------------------------------------ scoring
@@ -244,6 +284,9 @@ class ReplanningTestBench:
         use_twin = self.twin_config is not None
         plan = self.plan(env, twin)[0].plan if use_twin else self.candidates(env, twin)[0]
         index, steps, replans, last_replan = 0, 0, 0, -cfg.cooldown
+        banet = use_twin and self.twin_config.source.startswith("banet")
+        pending_estimate = banet and cfg.estimate_after > 0
+        grasp_steps = 0
         aves: list[float] = []
         reasons: list[str] = []
         info: dict = {}
@@ -266,17 +309,20 @@ class ReplanningTestBench:
             if reached or not info.get("solver_converged", True):
                 index += 1
             if close and not base.is_grasping and index > 0 and plan.close[index - 1]:
-                index = 0  # the grasp missed: approach again
+                index = plan.restart  # the grasp missed: approach again
+            grasp_steps = grasp_steps + 1 if base.is_grasping else 0
             exhausted = index >= len(plan.waypoints)
             reason = "exhausted" if exhausted else ""
             if use_twin and base.is_grasping and twin.max_strain() > cfg.safety_strain:
                 reason = "safety"
             if use_twin and base.is_grasping and aves and aves[-1] > cfg.ave_threshold:
                 reason = "discrepancy"
-            trigger = reason in ("safety", "discrepancy")
             can = use_twin and replans < cfg.max_replans and steps - last_replan >= cfg.cooldown
+            if pending_estimate and grasp_steps >= cfg.estimate_after:
+                pending_estimate, reason, can = False, "estimate", True
+            trigger = reason in ("safety", "discrepancy", "estimate")
             if (trigger or exhausted) and can:
-                if self.twin_config.source.startswith("banet"):
+                if banet:
                     twin.estimate(self._probabilities(env))  # the new view's prediction
                     twin.sync(env)
                     twin.solve_tip(base.tip)

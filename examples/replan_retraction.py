@@ -8,9 +8,10 @@ twin and the real tissue side by side.
 
     python examples/replan_retraction.py --episodes 3 --seed 0
     python examples/replan_retraction.py --episodes 20 --weights best.pt --device cuda
+    python examples/replan_retraction.py --episodes 20 --workers 2   # episodes in 2 processes
 
-Without trained weights (none are shipped yet) pass --random-weights: an untrained BA-Net then
-stands in, which shows the plumbing, not BA-Net's merit.
+BA-Net is the shipped model unless --weights names another; --random-weights puts an untrained
+network in its place, which shows the plumbing, not BA-Net's merit.
 """
 
 from __future__ import annotations
@@ -38,6 +39,39 @@ def _predictor(args):
         save_weights(UNet(UNetConfig(widths=(4, 8, 8, 8, 8))), path)
         return AttachmentPredictor.from_pretrained(path, device=args.device)
     return AttachmentPredictor.from_pretrained(args.weights, device=args.device)
+
+
+_WORKER: dict = {}
+
+
+def _init_worker(args) -> None:
+    """Per process: one env, and the predictor if a row needs it."""
+    import torch
+
+    from dissect_env.envs import TissueRetractionEnv
+
+    torch.set_num_threads(1)
+    rows = [r for r in args.rows.split(",") if r]
+    needs_net = any(r.startswith("banet") or r == "none" for r in rows)
+    _WORKER["env"] = TissueRetractionEnv(device=args.device)
+    _WORKER["predictor"] = _predictor(args) if needs_net else None
+
+
+def _run(task):
+    """(row, episode, record or None, mesh or None) of one seeded episode of one row."""
+    from agents.testbench import ReplanningTestBench
+    from agents.twin import TwinConfig
+
+    row, seed, want_record = task
+    env, predictor = _WORKER["env"], _WORKER["predictor"]
+    cfg = None if row == "none" else TwinConfig(source=row)
+    needs_net = row.startswith("banet") or row == "none"
+    bench = ReplanningTestBench(cfg, predictor=predictor if needs_net else None)
+    record = [] if want_record else None
+    start = time.perf_counter()
+    episode = bench.run_episode(env, seed, record=record)
+    seconds = time.perf_counter() - start
+    return row, episode, seconds, record or None, env.mesh if record else None
 
 
 def _figure(record, mesh, path: Path, title: str) -> None:
@@ -87,52 +121,56 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--device", default="cpu", help="cpu or cuda (FEM, ray casts, BA-Net)")
     parser.add_argument("--out", default="replan_retraction.png", help="PNG of one episode")
     parser.add_argument("--figure-row", default="banet", help="row whose first episode is drawn")
+    parser.add_argument("--workers", type=int, default=1, help="processes running episodes")
     args = parser.parse_args(argv)
     rows = [r for r in args.rows.split(",") if r]
     bad = [r for r in rows if r not in ROWS]
     if bad or args.episodes < 1:
         raise SystemExit(f"--rows: expected names from {ROWS}; --episodes >= 1 (got {bad})")
-    import torch
-
-    from agents.testbench import ReplanningTestBench
-    from agents.twin import TwinConfig
-    from dissect_env.envs import TissueRetractionEnv
-
-    torch.set_num_threads(1)
-    needs_net = any(r.startswith("banet") or r == "none" for r in rows)
-    predictor = _predictor(args) if needs_net else None
-    env = TissueRetractionEnv(device=args.device)
+    if args.workers < 1:
+        raise SystemExit(f"--workers: expected an int >= 1, got {args.workers}")
     seeds = range(args.seed, args.seed + args.episodes)
-    print(f"TissueRetraction-v0, seeds {seeds.start}-{seeds.stop - 1}, device {args.device}")
+    figure_row = args.figure_row if args.figure_row in rows else rows[0]
+    tasks = [(r, s, r == figure_row and s == seeds.start) for r in rows for s in seeds]
+    print(
+        f"TissueRetraction-v0, seeds {seeds.start}-{seeds.stop - 1}, device {args.device}, "
+        f"{args.workers} worker(s)"
+    )
+    start = time.perf_counter()
+    if args.workers == 1:
+        _init_worker(args)
+        results = map(_run, tasks)
+    else:
+        import multiprocessing as mp
+
+        pool = mp.get_context("spawn").Pool(args.workers, _init_worker, (args,))
+        results = pool.imap(_run, tasks)
+    by_row: dict[str, list] = {r: [] for r in rows}
     print(
         f"{'twin':16s} {'success':>8s} {'damage':>8s} {'steps':>7s} {'AVE mm':>8s} "
         f"{'replans':>8s} {'s/ep':>6s}"
     )
-    figure_row = args.figure_row if args.figure_row in rows else rows[0]
-    for row in rows:
-        cfg = None if row == "none" else TwinConfig(source=row)
-        bench = ReplanningTestBench(cfg, predictor=predictor if needs_net else None)
-        start = time.perf_counter()
-        episodes, record = [], []
-        for s in seeds:
-            rec = [] if (row == figure_row and not episodes) else None
-            episodes.append(bench.run_episode(env, s, record=rec))
-            if rec:
-                record, figure_mesh = rec, env.mesh
-        seconds = (time.perf_counter() - start) / len(episodes)
-        aves = [a for e in episodes for a in e.ave_mm]
-        ave = f"{np.mean(aves):8.2f}" if aves else f"{'-':>8s}"
-        print(
-            f"{row:16s} {np.mean([e.success for e in episodes]):8.2f} "
-            f"{np.mean([e.damaged for e in episodes]):8.2f} "
-            f"{np.mean([e.steps for e in episodes]):7.1f} {ave} "
-            f"{np.mean([e.replans for e in episodes]):8.1f} {seconds:6.1f}",
-            flush=True,
-        )
+    for row, episode, seconds, record, mesh in results:
+        by_row[row].append((episode, seconds))
         if record:
             grasped = [r for r in record if np.abs(r[0]).max() > 0] or record
-            _figure(grasped[-1], figure_mesh, Path(args.out), f"{row} twin, seed {seeds.start}")
-    print(f"figure: {args.out}")
+            _figure(grasped[-1], mesh, Path(args.out), f"{row} twin, seed {seeds.start}")
+        if len(by_row[row]) == len(seeds):
+            episodes = [e for e, _ in by_row[row]]
+            aves = [a for e in episodes for a in e.ave_mm]
+            ave = f"{np.mean(aves):8.2f}" if aves else f"{'-':>8s}"
+            print(
+                f"{row:16s} {np.mean([e.success for e in episodes]):8.2f} "
+                f"{np.mean([e.damaged for e in episodes]):8.2f} "
+                f"{np.mean([e.steps for e in episodes]):7.1f} {ave} "
+                f"{np.mean([e.replans for e in episodes]):8.1f} "
+                f"{np.mean([t for _, t in by_row[row]]):6.1f}",
+                flush=True,
+            )
+    if args.workers > 1:
+        pool.close()
+        pool.join()
+    print(f"figure: {args.out} ({time.perf_counter() - start:.0f} s in all)")
 
 
 if __name__ == "__main__":

@@ -59,6 +59,14 @@ def test_candidates_are_scored_and_sorted(env):
 
 
 def test_no_twin_baseline_runs_with_a_predictor(env, tmp_path):
+    predictor = _tiny_predictor(tmp_path)
+    episode = ReplanningTestBench(None, predictor=predictor).run_episode(env, 1)
+    assert episode.replans == 0 and episode.ave_mm == () and 1 <= episode.steps <= 30
+    with pytest.raises(ValueError, match="predictor"):
+        ReplanningTestBench(TwinConfig(source="banet"))
+
+
+def _tiny_predictor(tmp_path):
     import torch
 
     from banet.model import UNet, UNetConfig, save_weights
@@ -66,11 +74,47 @@ def test_no_twin_baseline_runs_with_a_predictor(env, tmp_path):
 
     torch.manual_seed(0)
     save_weights(UNet(UNetConfig(widths=(4, 8, 8, 8, 8))), tmp_path / "w.pt")
-    predictor = AttachmentPredictor.from_pretrained(tmp_path / "w.pt")
-    episode = ReplanningTestBench(None, predictor=predictor).run_episode(env, 1)
-    assert episode.replans == 0 and episode.ave_mm == () and 1 <= episode.steps <= 30
-    with pytest.raises(ValueError, match="predictor"):
-        ReplanningTestBench(TwinConfig(source="banet"))
+    return AttachmentPredictor.from_pretrained(tmp_path / "w.pt")
+
+
+def test_grasping_candidates_include_regrasps_that_release_where_the_grasp_began(env):
+    bench = _bench("oracle")
+    env.reset(seed=2)
+    twin = bench._make_twin(env)
+    best = bench.plan(env, twin)[0].plan
+    base = env.unwrapped
+    for target, close in zip(best.waypoints[:6], best.close[:6], strict=True):
+        for _ in range(10):  # at least one step per waypoint (its jaw command), as the bench
+            move = np.clip((target - base.tip) / base.config.max_step, -1, 1)
+            env.step(np.array([*move, 1.0 if close else -1.0], dtype=np.float32))
+            twin.sync(env)
+            twin.solve_tip(base.tip)
+            if np.linalg.norm(base.tip - target) <= 5e-4:
+                break
+    assert base.is_grasping and twin.is_grasping
+    plans = bench.candidates(env, twin)
+    regrasps = [p for p in plans if p.name.startswith("regrasp")]
+    assert regrasps and any(p.name.startswith("continue") for p in plans)
+    start = twin._tip_at_grasp
+    for p in regrasps:
+        opened = int(np.argmin(p.close))  # the first open waypoint: the release
+        assert p.close[:opened].all() and np.allclose(p.waypoints[opened], start)
+        assert p.restart == opened + 1 and not p.close[p.restart] and p.close[-1]
+    # Without `regrasp`, only continuations.
+    plain = _bench("oracle", regrasp=False).candidates(env, twin)
+    assert not any(p.name.startswith("regrasp") for p in plain)
+
+
+def test_banet_twin_re_estimates_after_the_first_grasp_steps(env, tmp_path):
+    predictor = _tiny_predictor(tmp_path)
+    cfg = BenchConfig(arc_angles=(np.radians(130.0),), top_grasps=1, estimate_after=2)
+    cfg = dataclasses.replace(cfg, grasp=dataclasses.replace(cfg.grasp, num_candidates=2))
+    bench = ReplanningTestBench(TwinConfig(source="banet"), cfg, predictor=predictor)
+    episode = bench.run_episode(env, 1)
+    assert episode.replan_reasons[:1] == ("estimate",)
+    assert episode.replan_reasons.count("estimate") == 1
+    zero = _bench("zero", estimate_after=2).run_episode(env, 1)  # not a BA-Net twin
+    assert "estimate" not in zero.replan_reasons
 
 
 def test_bad_plans_and_configs_are_rejected():
@@ -80,6 +124,10 @@ def test_bad_plans_and_configs_are_rejected():
         CandidatePlan("x", np.zeros((2, 3)), np.zeros(3, bool))
     with pytest.raises(ValueError, match="ave_threshold"):
         BenchConfig(ave_threshold=0.0)
+    with pytest.raises(ValueError, match="restart"):
+        CandidatePlan("x", np.zeros((2, 3)), np.zeros(2, bool), restart=2)
+    with pytest.raises(ValueError, match="estimate_after"):
+        BenchConfig(estimate_after=-1)
 
 
 def test_example_prints_the_table_and_draws_the_figure(tmp_path):
@@ -90,6 +138,7 @@ def test_example_prints_the_table_and_draws_the_figure(tmp_path):
     root = Path(__file__).resolve().parents[1]
     png = tmp_path / "replan.png"
     args = ["--episodes", "1", "--seed", "3", "--rows", "zero,oracle", "--figure-row", "oracle"]
+    args += ["--workers", "2"]
     out = subprocess.run(
         [sys.executable, "examples/replan_retraction.py", *args, "--out", str(png)],
         cwd=root,

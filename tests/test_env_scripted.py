@@ -117,7 +117,8 @@ def test_oracle_policy_and_zero_probe_lift_do_not_probe():
     env = TissueRetractionEnv()
     obs, info = env.reset(seed=0)
     info = dict(info, banet_probabilities=np.asarray(info["attached"], np.float32))
-    for cfg in (ScriptedConfig(source="oracle"), ScriptedConfig(source="banet", probe_lift=0.0)):
+    zero = ScriptedConfig(source="banet", probe_lift=0.0, recheck_steps=0)
+    for cfg in (ScriptedConfig(source="oracle"), zero):
         policy = ScriptedRetraction(cfg)
         policy.reset(obs, info)
         o, i = obs, info
@@ -130,3 +131,84 @@ def test_oracle_policy_and_zero_probe_lift_do_not_probe():
         info = dict(info, banet_probabilities=np.asarray(info["attached"], np.float32))
     with pytest.raises(ValueError, match="probe_lift"):
         ScriptedConfig(probe_lift=-0.001)
+
+
+class _LatePrediction(_StagedPrediction):
+    """No evidence (arbitrary attachments) until `after` steps, the truth from then on: a view
+    that becomes informative only once the retraction has deformed the flap."""
+
+    after = 0
+
+    def reset(self, seed):
+        self.steps = 0
+        return super().reset(seed)
+
+    def step(self, action):
+        self.steps += 1
+        obs, reward, term, trunc, info = self.env.step(action)
+        prob = self.truth if self.steps >= self.after else np.zeros_like(self.truth)
+        return obs, reward, term, trunc, dict(info, banet_probabilities=prob)
+
+
+def _run_phases(env, policy, obs, info, steps):
+    """(phase, action, tool tip after the step) of each step until the episode ends."""
+    out = []
+    for _ in range(steps):
+        action = policy.act(obs, info)
+        phase = policy.phase
+        obs, _, term, trunc, info = env.step(action)
+        out.append((phase, action, np.asarray(obs["tool_tip"], float)))
+        if term or trunc:
+            break
+    return out
+
+
+def test_recheck_retraces_and_regrasps_where_the_new_view_points():
+    env = _LatePrediction(TissueRetractionEnv())
+    obs, info = env.reset(seed=1)
+    cfg = ScriptedConfig(source="banet", probe_lift=0.0, recheck_steps=2)
+    policy = ScriptedRetraction(cfg)
+    first = policy.reset(obs, info)
+    mesh = info["mesh"]
+    truth_plan = plan_retraction(
+        mesh, estimate_attachments(dict(info, banet_probabilities=env.truth), mesh, cfg), cfg
+    )
+    assert np.linalg.norm(first.grasp_point - truth_plan.grasp_point) > cfg.regrasp_distance
+    env.after = 10**6
+    trace = []
+    for _ in range(60):  # until two steps of the first arc are done
+        action = policy.act(obs, info)
+        trace.append(policy.phase)
+        obs, _, _, _, info = env.step(action)
+        if trace.count("retract") == cfg.recheck_steps:
+            break
+    assert trace.count("retract") == cfg.recheck_steps and policy.plan is first
+    env.after = 0  # the deformed view now shows the truth
+    info = dict(info, banet_probabilities=env.truth)
+    steps = _run_phases(env, policy, obs, info, 60)
+    phases = [p for p, _, _ in steps]
+    assert phases[0] == "retrace"
+    end = max(i for i, p in enumerate(phases) if p == "retrace")
+    # Back at the first grasp point, the jaw opens, and the new plan's approach begins.
+    assert np.linalg.norm(steps[end][2] - first.grasp_point) <= 2 * cfg.tolerance
+    assert phases[end + 1] == "approach" and steps[end + 1][1][3] < 0
+    assert policy.plan.grasp_node == truth_plan.grasp_node
+    assert "retract" in phases[end + 1 :]  # grasped anew, retracting along the new arc
+
+
+def test_recheck_keeps_the_grasp_when_the_plan_stays_and_counts_are_checked():
+    env = _LatePrediction(TissueRetractionEnv())
+    obs, info = env.reset(seed=1)
+    info = dict(info, banet_probabilities=env.truth)  # the truth from the start
+    cfg = ScriptedConfig(source="banet", probe_lift=0.0, recheck_steps=2, rechecks=3)
+    policy = ScriptedRetraction(cfg)
+    first = policy.reset(obs, info)
+    steps = _run_phases(env, policy, obs, info, 40)
+    phases = [p for p, _, _ in steps]
+    assert "retract" in phases and "retrace" not in phases
+    assert policy.plan.grasp_node == first.grasp_node and policy.plan is not first
+    for bad in ({"recheck_steps": -1}, {"rechecks": 1.5}, {"regrasps": True}):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            ScriptedConfig(**bad)
+    with pytest.raises(ValueError, match="regrasp_distance"):
+        ScriptedConfig(regrasp_distance=0.0)
