@@ -5,7 +5,9 @@ At reset the policy estimates the attached nodes, from BA-Net's per-node probabi
 the ground truth in ``info["attached"]``. BA-Net reads attachments off a deformation, and the
 flap at reset is undeformed, so with BA-Net the policy first probes: it grasps where the reset
 estimate points, lifts by `probe_lift`, takes the prediction of that deformed view, puts the
-flap back and releases it, and plans again. The plan grasps the top-surface node farthest from
+flap back and releases it, and plans again; two steps into the retraction it plans once more
+from that larger deformation (`recheck_steps`), and if the new plan grasps elsewhere it retraces
+its arc, releases and regrasps. The plan grasps the top-surface node farthest from
 the estimated attachments and moves the tool tip along an arc about the estimated dissection
 line: the grasp point turns up and back about the line point nearest to it, which lifts and
 peels the flap away from the attachments while keeping its distance to them (a straight pull
