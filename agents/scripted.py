@@ -48,15 +48,18 @@ class ScriptedConfig:
         tolerance: distance at which a waypoint counts as reached.
         max_step: the env's largest tip move per step (its `max_step`).
         probe_lift: with the BA-Net source, the straight lift of the probing grasp whose view
-            the plan is made from (0: plan once, from the reset prediction). It must exceed the
-            wrapper's `min_displacement` (1 mm) for that view to count as deformed; 3 mm did
-            best of 2-15 mm (README), larger probes above an attachment damage the flap.
+            the plan is made from (0: no probe; the first plan is the reset prediction's). It
+            must exceed the wrapper's `min_displacement` (1 mm) for that view to count as
+            deformed; larger probes above an attachment damage the flap (README: the lifts
+            tried).
         recheck_steps: with the BA-Net source, every this many steps of the retraction the
             policy plans again from that (larger) deformation, `rechecks` times per episode
             (0: never). It keeps its grasp and continues along the new plan's arc, unless the
             new grasp node lies more than `regrasp_distance` from the current one: then it
             retraces its arc back to the grasp point, releases and grasps anew (at most
-            `regrasps` times per episode).
+            `regrasps` times per episode). It reads the wrapper's current
+            ``info["banet_probabilities"]``: with `predict_every` > 1 or a fusion other than
+            "last", that is an older or a fused prediction.
         rechecks, regrasps, regrasp_distance: see `recheck_steps`.
     """
 
@@ -132,19 +135,22 @@ def estimate_attachments(info: dict, mesh, config: ScriptedConfig) -> np.ndarray
     return est
 
 
-def plan_retraction(mesh, estimated: np.ndarray, config: ScriptedConfig) -> Plan:
+def plan_retraction(
+    mesh, estimated: np.ndarray, config: ScriptedConfig, node: int | None = None
+) -> Plan:
     """Grasp node, hinge point and the tip's arc for a flap at rest with `estimated`
-    attachments."""
+    attachments; `node` fixes the grasp node (a grasp already held) instead of choosing it."""
     x = mesh.nodes.astype(np.float64)
     underside = mesh.bottom_nodes()
     est = estimated & underside if (estimated & underside).any() else estimated
-    top = (mesh.vertex_normals()[:, 2] > 0.5) & ~est
-    if not top.any():
-        top = mesh.surface_mask() & ~est
-    candidates = np.flatnonzero(top)
     att = np.flatnonzero(est)
-    d = np.linalg.norm(x[candidates, None] - x[None, att], axis=2).min(axis=1)
-    node = int(candidates[np.argmax(d)])
+    if node is None:
+        top = (mesh.vertex_normals()[:, 2] > 0.5) & ~est
+        if not top.any():
+            top = mesh.surface_mask() & ~est
+        candidates = np.flatnonzero(top)
+        d = np.linalg.norm(x[candidates, None] - x[None, att], axis=2).min(axis=1)
+        node = int(candidates[np.argmax(d)])
     line = np.flatnonzero(dissection_line(mesh, est, underside))
     if line.size == 0:
         line = att
@@ -190,6 +196,7 @@ class ScriptedRetraction:
         self._regrasps = self.config.regrasps
         self._retract_steps = 0
         self._retrace: list[np.ndarray] = []
+        self._trail: list[np.ndarray] = []
         return self.plan
 
     def _probe(self, tip: np.ndarray, info: dict) -> np.ndarray:
@@ -219,20 +226,21 @@ class ScriptedRetraction:
         self._rechecks -= 1
         self._retract_steps = 0
         cfg, plan = self.config, self.plan
-        new = plan_retraction(self._mesh, estimate_attachments(info, self._mesh, cfg), cfg)
+        est = estimate_attachments(info, self._mesh, cfg)
+        new = plan_retraction(self._mesh, est, cfg)
         moved = np.linalg.norm(new.grasp_point - plan.grasp_point) > cfg.regrasp_distance
         if moved and self._regrasps > 0:
             self._regrasps -= 1
-            done = plan.waypoints[: self._index]
-            self._retrace = [*done[::-1], plan.grasp_point]
+            self._retrace = [*self._trail[::-1], plan.grasp_point]
             self._retrace_budget = 2 * len(self._retrace) + 2  # IK may clip a waypoint
             self._next_plan = new
             self.phase = "retrace"
             return
         if moved:  # no regrasp left: keep the current arc
             return
-        self.plan = new
-        self._index = int(np.argmin(np.linalg.norm(new.waypoints - tip, axis=1)))
+        # Same grasp: the held node's arc about the new hinge, from its waypoint nearest the tip.
+        self.plan = plan_retraction(self._mesh, est, cfg, node=plan.grasp_node)
+        self._index = int(np.argmin(np.linalg.norm(self.plan.waypoints - tip, axis=1)))
 
     def _retrace_step(self, tip: np.ndarray) -> np.ndarray:
         """Back along the executed arc to the grasp point, then release for the new plan."""
@@ -243,6 +251,7 @@ class ScriptedRetraction:
         if self._retrace and self._retrace_budget >= 0:
             return self._toward(tip, self._retrace[0], 1.0)
         self.plan, self._index, self.phase = self._next_plan, 0, "approach"
+        self._trail = []
         return np.array([0.0, 0.0, 0.0, -1.0], dtype=np.float32)
 
     def _toward(self, tip: np.ndarray, target: np.ndarray, jaw: float) -> np.ndarray:
@@ -290,6 +299,7 @@ class ScriptedRetraction:
                     return self._retrace_step(tip)
                 plan = self.plan
             self._retract_steps += 1
+            self._trail.append(tip.copy())  # where the grasp has been, for a retrace
             if not info.get("solver_converged", True):
                 self._index += 1  # that waypoint could not be solved: aim at the next one
             while self._index < len(plan.waypoints) and (

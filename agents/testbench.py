@@ -84,7 +84,9 @@ class BenchConfig:
         max_replans: replans per episode.
         cooldown: steps between two replans.
         estimate_after: with a BA-Net twin, re-estimate and replan this many steps into the
-            episode's first grasp (0: only on the other triggers); not held by `cooldown`.
+            episode's first grasp (the step that closes the jaw counts; 0: only on the other
+            triggers). Neither `cooldown` nor `max_replans` holds it back; it counts as a
+            replan and starts a cooldown.
         regrasp: while grasping, also try releasing and grasping anew elsewhere.
         reach_cost: score lost by a plan with an unreachable waypoint.
         grasp: the grasp planner's settings (and the scoring weights).
@@ -223,7 +225,7 @@ class ReplanningTestBench:
     def _regrasps(self, env, twin: DigitalTwin, tip: np.ndarray, visible) -> list[CandidatePlan]:
         """While grasping: straight back to where the grasp began, open there, then one of
         `_grasps`' plans (a missed new grasp restarts at its hover point)."""
-        start = np.asarray(twin._tip_at_grasp, dtype=np.float64)
+        start = np.asarray(twin.tip_at_grasp, dtype=np.float64)
         count = max(1, math.ceil(np.linalg.norm(start - tip) / self.config.grasp.arc_step))
         back = tip + (start - tip) * (np.arange(1, count + 1) / count)[:, None]
         head = np.vstack([back, start])

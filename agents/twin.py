@@ -205,6 +205,11 @@ class DigitalTwin:
         return (self.mesh.nodes + self.displacement).astype(np.float32)
 
     @property
+    def tip_at_grasp(self) -> np.ndarray:
+        """(3,) where the tool tip was when the current grasp closed."""
+        return self._tip_at_grasp.copy()
+
+    @property
     def is_grasping(self) -> bool:
         return self.grasped.size > 0
 

@@ -161,7 +161,7 @@ HELP = {
     "seed": "seed of the initialization, dropout and shuffling",
     "init_weights": "start from these weights (best.pt or last.pt of an earlier run, or shipped "
     "weights) instead of a random initialization; the optimizer and the one-cycle schedule start "
-    "afresh (a warm restart). Empty: random",
+    "afresh (a warm restart), and output_prior is not applied. Empty: random",
 }
 
 
@@ -236,6 +236,8 @@ class Trainer:
                 "--resume on the command line) or choose another out_dir"
             )
         torch.manual_seed(config.seed)
+        # (resuming, the checkpoint's weights replace the initial ones: init_weights unread)
+        self._resuming = resume and self.last_path.exists()
         self.model = self.build_model().to(self.device)
         if config.channels_last and self.device.type == "cuda":
             self.model = self.model.to(memory_format=torch.channels_last_3d)
@@ -255,7 +257,7 @@ class Trainer:
     # ---- hooks -------------------------------------------------------------------------------
 
     def build_model(self) -> UNet:
-        if self.config.init_weights:
+        if self.config.init_weights and not self._resuming:
             return self._initial_weights(self.config.init_weights)
         # Attached cells are about 0.1 % of the grid: starting every voxel at probability 0.5
         # spends the first epochs on BCE pushing all of them down before Dice can act.

@@ -123,7 +123,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--figure-row", default="banet", help="row whose first episode is drawn")
     parser.add_argument("--workers", type=int, default=1, help="processes running episodes")
     args = parser.parse_args(argv)
-    rows = [r for r in args.rows.split(",") if r]
+    rows = list(dict.fromkeys(r for r in args.rows.split(",") if r))
     bad = [r for r in rows if r not in ROWS]
     if bad or args.episodes < 1:
         raise SystemExit(f"--rows: expected names from {ROWS}; --episodes >= 1 (got {bad})")
@@ -137,14 +137,19 @@ def main(argv: list[str] | None = None) -> None:
         f"{args.workers} worker(s)"
     )
     start = time.perf_counter()
+    _init_worker(args)  # here too: a bad --weights fails now, not in every worker
     if args.workers == 1:
-        _init_worker(args)
-        results = map(_run, tasks)
+        _report(args, rows, seeds, map(_run, tasks))
     else:
         import multiprocessing as mp
 
-        pool = mp.get_context("spawn").Pool(args.workers, _init_worker, (args,))
-        results = pool.imap(_run, tasks)
+        with mp.get_context("spawn").Pool(args.workers, _init_worker, (args,)) as pool:
+            _report(args, rows, seeds, pool.imap(_run, tasks))
+    print(f"figure: {args.out} ({time.perf_counter() - start:.0f} s in all)")
+
+
+def _report(args, rows, seeds, results) -> None:
+    """Print each row's line once its episodes are in, and draw the figure episode."""
     by_row: dict[str, list] = {r: [] for r in rows}
     print(
         f"{'twin':16s} {'success':>8s} {'damage':>8s} {'steps':>7s} {'AVE mm':>8s} "
@@ -167,10 +172,6 @@ def main(argv: list[str] | None = None) -> None:
                 f"{np.mean([t for _, t in by_row[row]]):6.1f}",
                 flush=True,
             )
-    if args.workers > 1:
-        pool.close()
-        pool.join()
-    print(f"figure: {args.out} ({time.perf_counter() - start:.0f} s in all)")
 
 
 if __name__ == "__main__":

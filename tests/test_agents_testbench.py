@@ -95,7 +95,7 @@ def test_grasping_candidates_include_regrasps_that_release_where_the_grasp_began
     plans = bench.candidates(env, twin)
     regrasps = [p for p in plans if p.name.startswith("regrasp")]
     assert regrasps and any(p.name.startswith("continue") for p in plans)
-    start = twin._tip_at_grasp
+    start = twin.tip_at_grasp
     for p in regrasps:
         opened = int(np.argmin(p.close))  # the first open waypoint: the release
         assert p.close[:opened].all() and np.allclose(p.waypoints[opened], start)

@@ -224,6 +224,17 @@ def test_init_weights_warm_starts_a_new_schedule(tmp_path):
     assert warm.epoch == 1
     _, extra = load_weights(tmp_path / "b" / "best.pt")
     assert extra["train_config"]["init_weights"] == str(tmp_path / "a" / "best.pt")
+    # A resumed warm-started run takes its weights from its checkpoint, not the initial file.
+    init = tmp_path / "init.pt"
+    init.write_bytes((tmp_path / "a" / "best.pt").read_bytes())
+    cfg = _config(epochs=2, init_weights=str(init))
+    with pytest.raises(_Stop):
+        _StopAfter(cfg, train, val, tmp_path / "e", progress=False).fit()
+    init.unlink()
+    resumed = Trainer(cfg, train, val, tmp_path / "e", resume=True, progress=False)
+    assert resumed.epoch == 1
+    resumed.fit()
+    assert resumed.epoch == 2
     with pytest.raises(ValueError, match=r"init_weights: .* is not a file"):
         Trainer(_config(init_weights=str(tmp_path / "none.pt")), train, val, tmp_path / "c")
     other = UNetConfig(widths=(4, 8), convs=(1, 1), dropout=0.1)
