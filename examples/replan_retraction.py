@@ -44,6 +44,11 @@ def _predictor(args):
 _WORKER: dict = {}
 
 
+def _needs_net(row: str) -> bool:
+    """Whether a row plans from BA-Net's predictions (its twins, and the no-twin baseline)."""
+    return row.startswith("banet") or row == "none"
+
+
 def _init_worker(args) -> None:
     """Per process: one env, and the predictor if a row needs it."""
     import torch
@@ -52,21 +57,20 @@ def _init_worker(args) -> None:
 
     torch.set_num_threads(1)
     rows = [r for r in args.rows.split(",") if r]
-    needs_net = any(r.startswith("banet") or r == "none" for r in rows)
     _WORKER["env"] = TissueRetractionEnv(device=args.device)
-    _WORKER["predictor"] = _predictor(args) if needs_net else None
+    _WORKER["predictor"] = _predictor(args) if any(map(_needs_net, rows)) else None
 
 
 def _run(task):
-    """(row, episode, record or None, mesh or None) of one seeded episode of one row."""
+    """(row, episode, seconds, record or None, mesh or None) of one seeded episode of one
+    row; the record and mesh only for the figure's episode."""
     from agents.testbench import ReplanningTestBench
     from agents.twin import TwinConfig
 
     row, seed, want_record = task
     env, predictor = _WORKER["env"], _WORKER["predictor"]
     cfg = None if row == "none" else TwinConfig(source=row)
-    needs_net = row.startswith("banet") or row == "none"
-    bench = ReplanningTestBench(cfg, predictor=predictor if needs_net else None)
+    bench = ReplanningTestBench(cfg, predictor=predictor if _needs_net(row) else None)
     record = [] if want_record else None
     start = time.perf_counter()
     episode = bench.run_episode(env, seed, record=record)
@@ -137,11 +141,14 @@ def main(argv: list[str] | None = None) -> None:
         f"{args.workers} worker(s)"
     )
     start = time.perf_counter()
-    _init_worker(args)  # here too: a bad --weights fails now, not in every worker
     if args.workers == 1:
+        _init_worker(args)
         _report(args, rows, seeds, map(_run, tasks))
     else:
         import multiprocessing as mp
+
+        if any(map(_needs_net, rows)):
+            _predictor(args)  # a bad --weights fails here once, not in every worker
 
         with mp.get_context("spawn").Pool(args.workers, _init_worker, (args,)) as pool:
             _report(args, rows, seeds, pool.imap(_run, tasks))
