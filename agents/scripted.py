@@ -1,11 +1,12 @@
 """A scripted retraction policy: grasp away from the (predicted) attachments, peel the flap up.
 
 At reset the policy estimates the attached nodes, from BA-Net's per-node probabilities in
-``info["banet_probabilities"]`` (`dissect_env.wrappers.BANetObservation`) or, as an oracle, from
-the ground truth in ``info["attached"]``. BA-Net reads attachments off a deformation, and the
-flap at reset is undeformed, so with BA-Net the policy first probes: it grasps where the reset
-estimate points, lifts by `probe_lift`, takes the prediction of that deformed view, puts the
-flap back and releases it, and plans again; two steps into the retraction it plans once more
+``info["banet_probabilities"]`` (`dissect_env.wrappers.BANetObservation`), from the scene's prior
+alone (`camera_prior`: the camera faces the flap's free end) or, as an oracle, from the ground
+truth in ``info["attached"]``. BA-Net reads attachments off a deformation, and the flap at reset
+is undeformed, so with BA-Net the policy first probes: it grasps where the scene's prior puts the
+free end (`probe_at`), lifts by `probe_lift`, takes the prediction of that deformed view, puts
+the flap back and releases it, and plans again; two steps into the retraction it plans once more
 from that larger deformation (`recheck_steps`), and if the new plan grasps elsewhere it retraces
 its arc, releases and regrasps. The plan grasps the top-surface node farthest from
 the estimated attachments and moves the tool tip along an arc about the estimated dissection
@@ -27,9 +28,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from agents.prior import camera_position, camera_prior
 from dissect_env.envs.geometry import dissection_line
 
-SOURCES = ("auto", "banet", "oracle")
+SOURCES = ("auto", "banet", "oracle", "prior")
+PROBE_AT = ("camera", "prediction")
 
 
 @dataclass(frozen=True)
@@ -38,7 +41,9 @@ class ScriptedConfig:
 
     Attributes:
         source: where the attachment estimate comes from: "banet" (the wrapper's info),
-            "oracle" (the ground truth in the reset info) or "auto" (BA-Net when present).
+            "oracle" (the ground truth in the reset info), "prior" (`camera_prior` alone, no
+            probe: the baseline that shows what BA-Net's evidence adds) or "auto" (BA-Net when
+            present, else the oracle).
         threshold: BA-Net probability at which a node counts as attached.
         hover: height above the grasp point the tool passes before it descends.
         grasp_offset: height above the grasp node where the jaw closes (the env grasps within
@@ -52,6 +57,11 @@ class ScriptedConfig:
             must exceed the wrapper's `min_displacement` (1 mm) for that view to count as
             deformed; larger probes above an attachment damage the flap (README: the lifts
             tried).
+        probe_at: with the BA-Net source, where the probing grasp goes: "camera" (planned
+            from `camera_prior`, the scene's prior) or "prediction" (from the reset prediction,
+            whose undeformed view carries no evidence: there the probe tore the flap in 4 of
+            50 episodes, and the policy succeeded in 68 %; README).
+        prior_share: the far share of the flap's extent that `camera_prior` takes as attached.
         recheck_steps: with the BA-Net source, every this many steps of the retraction the
             policy plans again from that (larger) deformation, `rechecks` times per episode
             (0: never). It keeps its grasp and continues along the new plan's arc, unless the
@@ -72,6 +82,8 @@ class ScriptedConfig:
     tolerance: float = 0.0005
     max_step: float = 0.005
     probe_lift: float = 0.003
+    probe_at: str = "camera"
+    prior_share: float = 0.25
     recheck_steps: int = 2
     rechecks: int = 1
     regrasps: int = 1
@@ -80,6 +92,10 @@ class ScriptedConfig:
     def __post_init__(self) -> None:
         if self.source not in SOURCES:
             raise ValueError(f"source: expected one of {SOURCES}, got {self.source!r}")
+        if self.probe_at not in PROBE_AT:
+            raise ValueError(f"probe_at: expected one of {PROBE_AT}, got {self.probe_at!r}")
+        if not 0 < self.prior_share < 1:
+            raise ValueError(f"prior_share: expected a value in (0, 1), got {self.prior_share}")
         if not 0 < self.threshold < 1:
             raise ValueError(f"threshold: expected a value in (0, 1), got {self.threshold}")
         for name in ("hover", "arc_angle", "arc_step", "tolerance", "max_step"):
@@ -119,6 +135,8 @@ def estimate_attachments(info: dict, mesh, config: ScriptedConfig) -> np.ndarray
     """(N,) bool estimated attached surface nodes from the reset info (see `source`)."""
     source = resolved_source(info, config)
     surface = mesh.surface_mask()
+    if source == "prior":
+        return camera_prior(mesh, camera_position(info), config.prior_share) & surface
     if source == "oracle":
         if "attached" not in info:
             raise ValueError("info: the oracle source needs info['attached'] (reset info)")
@@ -184,16 +202,21 @@ class ScriptedRetraction:
         """Plan the episode from the reset observation and info (mesh and estimate)."""
         if "mesh" not in info:
             raise ValueError("info: expected the reset info of TissueRetraction (with 'mesh')")
-        self._mesh = info["mesh"]
-        est = estimate_attachments(info, self._mesh, self.config)
-        self.plan = plan_retraction(self._mesh, est, self.config)
+        self._mesh, cfg = info["mesh"], self.config
+        banet = resolved_source(info, cfg) == "banet"
+        if banet and "banet_probabilities" not in info:
+            raise ValueError("info: the banet source needs BANetObservation's banet_probabilities")
+        self._probing = banet and cfg.probe_lift > 0
+        if self._probing and cfg.probe_at == "camera":
+            est = camera_prior(self._mesh, camera_position(info), cfg.prior_share)
+        else:
+            est = estimate_attachments(info, self._mesh, cfg)
+        self.plan = plan_retraction(self._mesh, est, cfg)
         self.phase = "approach"
         self._index = 0
-        banet = resolved_source(info, self.config) == "banet"
-        self._probing = banet and self.config.probe_lift > 0
         self._lift_steps = 0
-        self._rechecks = self.config.rechecks if banet and self.config.recheck_steps > 0 else 0
-        self._regrasps = self.config.regrasps
+        self._rechecks = cfg.rechecks if banet and cfg.recheck_steps > 0 else 0
+        self._regrasps = cfg.regrasps
         self._retract_steps = 0
         self._retrace: list[np.ndarray] = []
         self._trail: list[np.ndarray] = []

@@ -16,7 +16,8 @@ The bench
 4. replans, after re-estimating the boundary conditions from the current view, when the AVE
    passes `ave_threshold` or the twin's predicted strain passes `safety_strain`, and (BA-Net
    twins) once `estimate_after` steps into the first grasp: BA-Net reads attachments off a
-   deformation, so the twin's first estimate, from the undeformed flap, holds little.
+   deformation, so the twin's first estimate, from the undeformed flap, would hold little:
+   BA-Net twins start from the scene's prior instead (`first_estimate`, `agents.prior`).
 
 `twin=None` (the "none" baseline) runs the first candidate, unscored and without replanning.
 """
@@ -37,7 +38,10 @@ from agents.grasp_planner import (
     run_plan,
     score_terms,
 )
+from agents.prior import camera_prior
 from agents.twin import DigitalTwin, TwinConfig, twin_error_mm
+
+FIRST_ESTIMATES = ("camera", "prediction")
 
 
 @dataclass(frozen=True)
@@ -87,6 +91,9 @@ class BenchConfig:
             episode's first grasp (the step that closes the jaw counts; 0: only on the other
             triggers). Neither `cooldown` nor `max_replans` holds it back; it counts as a
             replan and starts a cooldown.
+        first_estimate: a BA-Net twin's boundary conditions before its first re-estimate:
+            "camera" (the scene's prior, `agents.prior.camera_prior`, as probabilities 0 or 1)
+            or "prediction" (BA-Net's prediction of the undeformed flap).
         regrasp: while grasping, also try releasing and grasping anew elsewhere.
         reach_cost: score lost by a plan with an unreachable waypoint.
         grasp: the grasp planner's settings (and the scoring weights).
@@ -102,6 +109,7 @@ class BenchConfig:
     max_replans: int = 3
     cooldown: int = 3
     estimate_after: int = 2
+    first_estimate: str = "camera"
     regrasp: bool = True
     reach_cost: float = 1.0
     grasp: GraspPlannerConfig = field(default_factory=GraspPlannerConfig)
@@ -113,6 +121,10 @@ class BenchConfig:
             raise ValueError("ave_threshold, safety_strain: expected positive values")
         if self.max_replans < 0 or self.cooldown < 0 or self.estimate_after < 0:
             raise ValueError("max_replans, cooldown, estimate_after: expected values >= 0")
+        if self.first_estimate not in FIRST_ESTIMATES:
+            raise ValueError(
+                f"first_estimate: expected one of {FIRST_ESTIMATES}, got {self.first_estimate!r}"
+            )
 
 
 @dataclass(frozen=True)
@@ -179,6 +191,11 @@ class ReplanningTestBench:
 
     def _make_twin(self, env) -> DigitalTwin:
         cfg = self.twin_config or TwinConfig(source="banet")
+        if self.twin_config is not None and self.config.first_estimate == "camera":
+            if cfg.source.startswith("banet"):
+                base = env.unwrapped
+                prior = camera_prior(base.mesh, base.camera.position, cfg.prior_share)
+                return DigitalTwin.from_env(env, cfg, probabilities=prior.astype(np.float64))
         return DigitalTwin.from_env(env, cfg, probabilities=self._probabilities(env))
 
     # ------------------------------------------------------------------ candidates

@@ -10,6 +10,7 @@ nodes come from a boundary-condition source (the paper's Section VI-B use of BA-
   each node's displacement is weighted by how likely it is to be attached |
 | "zero" | none (the flap follows the tool rigidly) |
 | "all" | the whole lowest surface (`TetMesh.bottom_nodes`) |
+| "prior" | the scene's prior (`agents.prior.camera_prior`: the far end from the camera) |
 | "oracle" | the ground truth (privileged; the twin then matches the env to solver tolerance) |
 
 `sync` copies the robot's grasp (grasped nodes, their anchor, the tip) from the env, `solve_tip`
@@ -23,11 +24,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from agents.prior import camera_prior
 from dissect_env.envs.geometry import GreenStrain, dissection_line, exposure_groups
 from dissect_env.sensing import Scene, board
 from dissect_env.sim import BoundaryConditions, StaticSolver
 
-SOURCES = ("banet", "banet_weighted", "zero", "all", "oracle")
+SOURCES = ("banet", "banet_weighted", "zero", "all", "prior", "oracle")
 
 
 @dataclass(frozen=True)
@@ -39,11 +41,13 @@ class TwinConfig:
         threshold: BA-Net probability at which a node counts as attached ("banet"), and the
             level whose set the planner treats as the estimate ("banet_weighted").
         levels: probability levels of the "banet_weighted" twins (each fixes p >= level).
+        prior_share: the far share of the flap that the "prior" source fixes (`camera_prior`).
     """
 
     source: str = "banet"
     threshold: float = 0.5
     levels: tuple[float, ...] = (0.3, 0.5, 0.7)
+    prior_share: float = 0.25
 
     def __post_init__(self) -> None:
         if self.source not in SOURCES:
@@ -52,6 +56,8 @@ class TwinConfig:
             raise ValueError(f"threshold: expected a value in (0, 1), got {self.threshold}")
         if not self.levels or not all(0 < v < 1 for v in self.levels):
             raise ValueError(f"levels: expected values in (0, 1), got {self.levels}")
+        if not 0 < self.prior_share < 1:
+            raise ValueError(f"prior_share: expected a value in (0, 1), got {self.prior_share}")
 
 
 def fixed_sets(
@@ -59,8 +65,10 @@ def fixed_sets(
     mesh,
     probabilities: np.ndarray | None = None,
     attached: np.ndarray | None = None,
+    camera_position: np.ndarray | None = None,
 ) -> tuple[list[np.ndarray], np.ndarray]:
-    """The twin's fixed-node masks (one per simulated twin) and the estimate a planner uses."""
+    """The twin's fixed-node masks (one per simulated twin) and the estimate a planner uses
+    (`camera_position`, world m, for the "prior" source)."""
     n = mesh.num_nodes
     surface = mesh.surface_mask()
     src = config.source
@@ -80,6 +88,11 @@ def fixed_sets(
     if src == "all":
         bottom = mesh.bottom_nodes()
         return [bottom], bottom
+    if src == "prior":
+        if camera_position is None:
+            raise ValueError("camera_position: the 'prior' source needs the camera's position")
+        prior = camera_prior(mesh, camera_position, config.prior_share) & surface
+        return [prior], prior
     if attached is None:
         raise ValueError("attached: the 'oracle' source needs the ground-truth (N,) bool mask")
     att = np.asarray(attached, dtype=bool)
@@ -183,7 +196,10 @@ class DigitalTwin:
     # ------------------------------------------------------------------ estimate
     def estimate(self, probabilities=None, attached=None) -> None:
         """Set the boundary conditions from a (new) prediction; keeps the current grasp."""
-        self.fixed, self.estimated = fixed_sets(self.config, self.mesh, probabilities, attached)
+        cam = None if self.camera is None else self.camera.position
+        self.fixed, self.estimated = fixed_sets(
+            self.config, self.mesh, probabilities, attached, camera_position=cam
+        )
         n = self.mesh.num_nodes
         # Warm start the new twins from the current prediction (a re-estimate mid-grasp).
         start = np.mean(self.u, axis=0) if getattr(self, "u", None) else np.zeros((n, 3))

@@ -1,11 +1,13 @@
 """Success rate of the scripted retraction policy (and of random actions) on seeded episodes.
 
 The scripted policy grasps away from the attachments and peels the flap (agents/scripted.py).
-Its attachment estimate is the ground truth ("oracle", the check that the task is solvable)
-or BA-Net's prediction through `BANetObservation` ("banet"; needs trained weights, the
-shipped ones by default).
+Its attachment estimate is the ground truth ("oracle", the check that the task is solvable),
+BA-Net's prediction through `BANetObservation` ("banet"; needs trained weights, the shipped ones
+by default; it probes where the scene's prior puts the free end, `--probe-at`), or the scene's
+prior alone ("prior": the camera faces the free end; the baseline that shows what BA-Net adds).
 
     python examples/eval_scripted.py --episodes 100                     # oracle + random
+    python examples/eval_scripted.py --episodes 50 --seed 100 --source all --fusion last
     python examples/eval_scripted.py --episodes 50 --source banet --weights best.pt
     python examples/eval_scripted.py --episodes 20 --phantom            # the RAB phantoms
 """
@@ -20,7 +22,18 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description="Scripted retraction success rate.")
     parser.add_argument("--episodes", type=int, default=100)
     parser.add_argument("--seed", type=int, default=0, help="first episode seed")
-    parser.add_argument("--source", choices=("oracle", "banet", "both"), default="oracle")
+    parser.add_argument(
+        "--source",
+        choices=("oracle", "banet", "prior", "both", "all"),
+        default="oracle",
+        help="both: banet + oracle; all: banet + prior + oracle",
+    )
+    parser.add_argument(
+        "--probe-at",
+        choices=("camera", "prediction"),
+        default="camera",
+        help="where the BA-Net policy probes (ScriptedConfig.probe_at)",
+    )
     parser.add_argument("--weights", default=None, help="BA-Net checkpoint (default: shipped)")
     parser.add_argument("--fusion", default="intersection", help="BA-Net fusion over a run")
     parser.add_argument("--phantom", action="store_true", help="TissueRetractionPhantom-v0")
@@ -37,9 +50,11 @@ def main(argv: list[str] | None = None) -> None:
     tissue = "phantom" if args.phantom else "random"
     seeds = range(args.seed, args.seed + args.episodes)
     runs = []
-    if args.source in ("oracle", "both"):
+    if args.source in ("oracle", "both", "all"):
         runs.append(("oracle", TissueRetractionEnv(tissue=tissue), "oracle"))
-    if args.source in ("banet", "both"):
+    if args.source in ("prior", "all"):
+        runs.append(("prior", TissueRetractionEnv(tissue=tissue), "prior"))
+    if args.source in ("banet", "both", "all"):
         from dissect_env.wrappers import BANetObservation
 
         env = BANetObservation(
@@ -49,9 +64,8 @@ def main(argv: list[str] | None = None) -> None:
     print(f"TissueRetraction ({tissue} tissues), seeds {seeds.start}-{seeds.stop - 1}")
     for name, env, source in runs:
         start = time.perf_counter()
-        summary = evaluate(
-            env, ScriptedRetraction(ScriptedConfig(source=source)), seeds, args.progress
-        )
+        config = ScriptedConfig(source=source, probe_at=args.probe_at)
+        summary = evaluate(env, ScriptedRetraction(config), seeds, args.progress)
         steps = sum(e.steps for e in summary.episodes)
         print(
             summary.line(f"scripted/{name}")

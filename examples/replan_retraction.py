@@ -1,10 +1,13 @@
-"""Replanning test bench on TissueRetraction-v0 with BA-Net, Zero, All and oracle twins.
+"""Replanning test bench on TissueRetraction-v0 with BA-Net, Zero, All, prior and oracle twins.
 
 For each boundary-condition source the bench plans on a digital twin, executes on the env and
 replans when the twin drifts from the real tissue (agents/testbench.py); "none" executes the
-first BA-Net-based plan with no twin. Prints success rate, damage rate, mean steps and the
-twin-vs-real AVE (mm, visible nodes, while grasping), and writes a PNG of one episode with the
-twin and the real tissue side by side.
+first BA-Net-based plan with no twin. BA-Net twins start from the scene's prior (the far end
+from the camera, `agents.prior`; `--first-estimate prediction`: from the undeformed flap's
+prediction) and re-estimate two steps into the first grasp; the "prior" row keeps that prior
+throughout, which shows what BA-Net's estimates add. Prints success rate, damage rate, mean
+steps and the twin-vs-real AVE (mm, visible nodes, while grasping), and writes a PNG of one
+episode with the twin and the real tissue side by side.
 
     python examples/replan_retraction.py --episodes 3 --seed 0
     python examples/replan_retraction.py --episodes 20 --weights best.pt --device cuda
@@ -23,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-ROWS = ("banet", "banet_weighted", "zero", "all", "oracle", "none")
+ROWS = ("banet", "banet_weighted", "zero", "all", "prior", "oracle", "none")
 
 
 def _predictor(args):
@@ -58,19 +61,24 @@ def _init_worker(args) -> None:
     torch.set_num_threads(1)
     rows = [r for r in args.rows.split(",") if r]
     _WORKER["env"] = TissueRetractionEnv(device=args.device)
+    _WORKER["first_estimate"] = args.first_estimate
     _WORKER["predictor"] = _predictor(args) if any(map(_needs_net, rows)) else None
 
 
 def _run(task):
     """(row, episode, seconds, record or None, mesh or None) of one seeded episode of one
     row; the record and mesh only for the figure's episode."""
-    from agents.testbench import ReplanningTestBench
+    from agents.testbench import BenchConfig, ReplanningTestBench
     from agents.twin import TwinConfig
 
     row, seed, want_record = task
     env, predictor = _WORKER["env"], _WORKER["predictor"]
     cfg = None if row == "none" else TwinConfig(source=row)
-    bench = ReplanningTestBench(cfg, predictor=predictor if _needs_net(row) else None)
+    bench = ReplanningTestBench(
+        cfg,
+        BenchConfig(first_estimate=_WORKER["first_estimate"]),
+        predictor=predictor if _needs_net(row) else None,
+    )
     record = [] if want_record else None
     start = time.perf_counter()
     episode = bench.run_episode(env, seed, record=record)
@@ -126,6 +134,12 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--out", default="replan_retraction.png", help="PNG of one episode")
     parser.add_argument("--figure-row", default="banet", help="row whose first episode is drawn")
     parser.add_argument("--workers", type=int, default=1, help="processes running episodes")
+    parser.add_argument(
+        "--first-estimate",
+        choices=("camera", "prediction"),
+        default="camera",
+        help="BA-Net twins' first boundary conditions (BenchConfig.first_estimate)",
+    )
     args = parser.parse_args(argv)
     rows = list(dict.fromkeys(r for r in args.rows.split(",") if r))
     bad = [r for r in rows if r not in ROWS]

@@ -117,6 +117,25 @@ def test_banet_twin_re_estimates_after_the_first_grasp_steps(env, tmp_path):
     assert "estimate" not in zero.replan_reasons
 
 
+def test_banet_twins_start_from_the_scene_prior_unless_told(env, tmp_path):
+    from agents.prior import camera_prior
+
+    predictor = _tiny_predictor(tmp_path)
+    env.reset(seed=2)
+    prior = camera_prior(env.mesh, env.camera.position, 0.25)
+    for source in ("banet", "banet_weighted"):
+        bench = ReplanningTestBench(TwinConfig(source=source), predictor=predictor)
+        twin = bench._make_twin(env)
+        np.testing.assert_array_equal(twin.estimated, prior & env.mesh.surface_mask())
+        assert all((f == twin.estimated).all() for f in twin.fixed)
+    cfg = BenchConfig(first_estimate="prediction")
+    twin = ReplanningTestBench(TwinConfig(source="banet"), cfg, predictor=predictor)._make_twin(env)
+    expected = predictor.predict(*env.observed_state()).probabilities >= 0.5
+    np.testing.assert_array_equal(twin.estimated, expected & env.mesh.surface_mask())
+    zero = ReplanningTestBench(TwinConfig(source="zero"))._make_twin(env)
+    assert not zero.estimated.any()  # the other sources keep their own
+
+
 def test_bad_plans_and_configs_are_rejected():
     with pytest.raises(ValueError, match="waypoints"):
         CandidatePlan("x", np.zeros((0, 3)), np.zeros(0, bool))
@@ -128,6 +147,8 @@ def test_bad_plans_and_configs_are_rejected():
         CandidatePlan("x", np.zeros((2, 3)), np.zeros(2, bool), restart=2)
     with pytest.raises(ValueError, match="estimate_after"):
         BenchConfig(estimate_after=-1)
+    with pytest.raises(ValueError, match="first_estimate"):
+        BenchConfig(first_estimate="reset")
 
 
 def test_example_prints_the_table_and_draws_the_figure(tmp_path):

@@ -76,6 +76,13 @@ def test_fixed_sets_sources(tmp_path):
     np.testing.assert_array_equal(
         fixed_sets(TwinConfig(source="all"), mesh)[0][0], mesh.bottom_nodes()
     )
+    prior = fixed_sets(TwinConfig(source="prior"), mesh, camera_position=env.camera.position)[0]
+    y = mesh.nodes[:, 1]  # the camera looks along +y: the prior holds the far end
+    assert prior[0].any() and y[prior[0]].min() > 0.5 * (y.min() + y.max())
+    with pytest.raises(ValueError, match="camera_position"):
+        fixed_sets(TwinConfig(source="prior"), mesh)
+    with pytest.raises(ValueError, match="prior_share"):
+        TwinConfig(prior_share=0.0)
     oracle = fixed_sets(TwinConfig(source="oracle"), mesh, attached=info["attached"])[0][0]
     np.testing.assert_array_equal(oracle, info["attached"])
     with pytest.raises(ValueError, match="probabilities"):

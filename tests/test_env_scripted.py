@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from agents.prior import camera_prior
 from agents.rollout import evaluate
 from agents.scripted import (
     RandomPolicy,
@@ -60,6 +61,60 @@ def test_banet_source_needs_the_wrapper_info():
     assert plan.estimated.any()  # falls back to the most likely nodes
 
 
+def test_camera_prior_marks_the_far_end_of_the_underside():
+    env = TissueRetractionEnv()
+    hits, near_hits = 0.0, 0.0
+    for seed in range(4):
+        _, info = env.reset(seed=seed)
+        mesh, cam = info["mesh"], info["camera_position"]
+        prior = camera_prior(mesh, cam, 0.25)
+        under = mesh.bottom_nodes()
+        assert prior.any() and not (prior & ~under).any()
+        # The view runs along +y here (camera azimuth 90 degrees): the prior is the far quarter.
+        y = mesh.nodes[:, 1].astype(np.float64)
+        lo, hi = y.min(), y.max()
+        np.testing.assert_array_equal(prior, under & (y >= hi - 0.25 * (hi - lo)))
+        near = under & (y <= lo + 0.25 * (hi - lo))
+        truth = np.asarray(info["attached"], bool)
+        hits += truth[prior].mean()
+        near_hits += truth[near].mean()
+    assert hits > 0.2 and near_hits == 0.0  # the layout attaches the far end, never the near one
+    assert camera_prior(mesh, cam, 0.5).sum() > prior.sum()
+    above = 0.5 * (mesh.nodes.min(axis=0) + mesh.nodes.max(axis=0)) + np.array([0, 0, 0.4])
+    with pytest.raises(ValueError, match="straight above"):
+        camera_prior(mesh, above, 0.25)
+    with pytest.raises(ValueError, match="camera_position"):
+        camera_prior(mesh, [0.0, 1.0], 0.25)
+    for bad in ({"probe_at": "tool"}, {"prior_share": 1.0}):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            ScriptedConfig(**bad)
+
+
+def test_banet_policy_probes_at_the_free_end_and_prior_source_never_probes():
+    env = TissueRetractionEnv()
+    obs, info = env.reset(seed=2)
+    mesh = info["mesh"]
+    info = dict(info, banet_probabilities=np.zeros(mesh.num_nodes, np.float32))
+    expected = plan_retraction(
+        mesh, camera_prior(mesh, info["camera_position"], 0.25), ScriptedConfig()
+    )
+    first = ScriptedRetraction(ScriptedConfig(source="banet")).reset(obs, info)
+    assert first.grasp_node == expected.grasp_node
+    y = mesh.nodes[:, 1]
+    assert y[first.grasp_node] < 0.5 * (y.min() + y.max())  # the camera's (free) half
+    policy = ScriptedRetraction(ScriptedConfig(source="prior"))
+    assert policy.reset(obs, info).grasp_node == expected.grasp_node
+    for _ in range(30):
+        obs, _, term, trunc, info = env.step(policy.act(obs, info))
+        assert not policy.phase.startswith("probe") and policy.phase != "retrace"
+        if term or trunc:
+            break
+    _, info = env.reset(seed=2)
+    del info["camera_position"]
+    with pytest.raises(ValueError, match="camera_position"):
+        ScriptedRetraction(ScriptedConfig(source="prior")).reset(obs, info)
+
+
 def test_vector_policy_rejects_a_bad_num_envs():
     from agents.scripted import ScriptedVectorPolicy
 
@@ -89,7 +144,7 @@ class _StagedPrediction:
 def test_banet_policy_probes_then_plans_from_the_deformed_view():
     env = _StagedPrediction(TissueRetractionEnv())
     obs, info = env.reset(seed=1)  # (where the arbitrary probe grasp does no damage)
-    cfg = ScriptedConfig(source="banet", probe_lift=0.008)
+    cfg = ScriptedConfig(source="banet", probe_lift=0.008, probe_at="prediction")
     policy = ScriptedRetraction(cfg)
     first = policy.reset(obs, info)
     mesh = info["mesh"]

@@ -252,7 +252,9 @@ class TissueRetractionEnv(TissueSceneEnv):
     `TissueRetractionConfig` (default `default_config()`); keyword overrides replace its fields
     (e.g. `exposure_threshold=0.6`). `render_mode="rgb_array"` draws the camera view and a 3D
     view (matplotlib, slower than a step). `depth_image()` and `point_cloud()` give the
-    camera's data; `info` at reset holds the mesh, the attachments and the dissection line.
+    camera's data; `info` at reset holds the mesh, the attachments and the dissection line
+    (privileged), and the camera's position (`camera_position`, world m: the calibrated
+    extrinsics a robot knows).
 
     ## Version history
 
@@ -360,6 +362,7 @@ class TissueRetractionEnv(TissueSceneEnv):
             attached=layout.attached.copy(),
             dissection_line=layout.line.copy(),
             tracked_nodes=self._tracked.copy(),
+            camera_position=self.camera.position.astype(np.float64),
             young=material.young,
             poisson=material.poisson,
             source=layout.source,
