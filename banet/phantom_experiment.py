@@ -916,15 +916,22 @@ def _random_weights_file(seed: int) -> str:
 
 
 def _init_worker(weights: str, device: str, threads: int) -> None:
-    import torch
+    # An initializer that raises makes the pool respawn the worker forever (a silent hang):
+    # keep the error and let the first task raise it, which ends the run with its cause.
+    try:
+        import torch
 
-    from banet.predict import AttachmentPredictor
+        from banet.predict import AttachmentPredictor
 
-    torch.set_num_threads(threads)
-    _WORKER["predictor"] = AttachmentPredictor.from_pretrained(weights, device=device)
+        torch.set_num_threads(threads)
+        _WORKER["predictor"] = AttachmentPredictor.from_pretrained(weights, device=device)
+    except Exception as exc:
+        _WORKER["error"] = f"{type(exc).__name__}: {exc}"
 
 
 def _group_task(args) -> tuple[int, GroupResult, tuple[str, ...]]:
+    if "error" in _WORKER:
+        raise RuntimeError(f"phantom worker set-up failed: {_WORKER['error']}")
     index, group, cfg, modes, device = args
     return index, run_group(group, cfg, _WORKER["predictor"], modes, device), modes
 

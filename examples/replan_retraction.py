@@ -53,16 +53,20 @@ def _needs_net(row: str) -> bool:
 
 
 def _init_worker(args) -> None:
-    """Per process: one env, and the predictor if a row needs it."""
-    import torch
+    """Per process: one env, and the predictor if a row needs it. A pool respawns a worker
+    whose initializer raises, forever: the error is kept for `_run` to raise instead."""
+    try:
+        import torch
 
-    from dissect_env.envs import TissueRetractionEnv
+        from dissect_env.envs import TissueRetractionEnv
 
-    torch.set_num_threads(1)
-    rows = [r for r in args.rows.split(",") if r]
-    _WORKER["env"] = TissueRetractionEnv(device=args.device)
-    _WORKER["first_estimate"] = args.first_estimate
-    _WORKER["predictor"] = _predictor(args) if any(map(_needs_net, rows)) else None
+        torch.set_num_threads(1)
+        rows = [r for r in args.rows.split(",") if r]
+        _WORKER["env"] = TissueRetractionEnv(device=args.device)
+        _WORKER["first_estimate"] = args.first_estimate
+        _WORKER["predictor"] = _predictor(args) if any(map(_needs_net, rows)) else None
+    except Exception as exc:
+        _WORKER["error"] = f"{type(exc).__name__}: {exc}"
 
 
 def _run(task):
@@ -71,6 +75,8 @@ def _run(task):
     from agents.testbench import BenchConfig, ReplanningTestBench
     from agents.twin import TwinConfig
 
+    if "error" in _WORKER:
+        raise RuntimeError(f"worker set-up failed: {_WORKER['error']}")
     row, seed, want_record = task
     env, predictor = _WORKER["env"], _WORKER["predictor"]
     cfg = None if row == "none" else TwinConfig(source=row)
