@@ -13,6 +13,10 @@ from the ground truth as an oracle) and of random actions.
 `--untrained` writes a freshly initialised BA-Net checkpoint and uses it (for runs where the
 trained weights are not available; the estimate is then noise). `--small` trains for a few
 hundred steps with predictions every 10 steps and evaluates 2 episodes per policy.
+`--eval-only` skips training and evaluates the policy saved in `--out`.
+
+PPO is evaluated with the `--predict-every` it was trained with; the scripted policy with a
+prediction every step, which its probe and recheck need (they read the view they just made).
 """
 
 from __future__ import annotations
@@ -119,6 +123,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--device", default="cpu", help="device of the network")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--small", action="store_true", help="tiny settings for CI")
+    parser.add_argument(
+        "--eval-only", action="store_true", help="evaluate the policy saved in --out"
+    )
     args = parser.parse_args(argv)
     if args.small:
         args.timesteps, args.num_envs, args.eval_episodes = 256, 2, 2
@@ -139,44 +146,55 @@ def main(argv: list[str] | None = None) -> None:
         (lambda i=i: make_env(predictor, args.predict_every, args.max_steps, str(out / f"m{i}")))
         for i in range(args.num_envs)
     ]
-    venv = VecNormalize(DummyVecEnv(fns), norm_obs=True, norm_reward=False)
-    venv.seed(args.seed)
-    n_steps = 64 if args.small else 256
-    model = PPO(
-        "MultiInputPolicy",
-        venv,
-        n_steps=n_steps,
-        batch_size=64,
-        n_epochs=4 if args.small else 10,
-        learning_rate=3e-4,
-        gamma=0.98,
-        seed=args.seed,
-        verbose=0,
-        device="cpu",
-    )
-    start = time.perf_counter()
-    model.learn(total_timesteps=args.timesteps)
-    train_seconds = time.perf_counter() - start
-    model.save(out / "ppo_policy.zip")
-    venv.save(str(out / "vecnormalize.pkl"))
-    episodes = learning_curve(out, out / "learning_curve.png")
-    print(
-        f"trained {args.timesteps} timesteps in {train_seconds:.0f} s ({episodes} episodes); "
-        f"saved {out / 'ppo_policy.zip'}, {out / 'learning_curve.png'}"
-    )
+    if args.eval_only:
+        for name in ("ppo_policy.zip", "vecnormalize.pkl"):
+            if not (out / name).is_file():
+                raise SystemExit(f"--eval-only: no {name} in {out} (train first)")
+        model = PPO.load(out / "ppo_policy.zip", device="cpu")
+        # (no monitor: that would overwrite the training run's monitor files)
+        plain = DummyVecEnv([lambda: make_env(predictor, args.predict_every, args.max_steps)])
+        venv = VecNormalize.load(str(out / "vecnormalize.pkl"), plain)
+    else:
+        venv = VecNormalize(DummyVecEnv(fns), norm_obs=True, norm_reward=False)
+        venv.seed(args.seed)
+        n_steps = 64 if args.small else 256
+        model = PPO(
+            "MultiInputPolicy",
+            venv,
+            n_steps=n_steps,
+            batch_size=64,
+            n_epochs=4 if args.small else 10,
+            learning_rate=3e-4,
+            gamma=0.98,
+            seed=args.seed,
+            verbose=0,
+            device="cpu",
+        )
+        start = time.perf_counter()
+        model.learn(total_timesteps=args.timesteps)
+        train_seconds = time.perf_counter() - start
+        model.save(out / "ppo_policy.zip")
+        venv.save(str(out / "vecnormalize.pkl"))
+        episodes = learning_curve(out, out / "learning_curve.png")
+        print(
+            f"trained {args.timesteps} timesteps in {train_seconds:.0f} s ({episodes} episodes); "
+            f"saved {out / 'ppo_policy.zip'}, {out / 'learning_curve.png'}"
+        )
 
     venv.training = False
     env = make_env(predictor, args.predict_every, args.max_steps)
+    every_step = env if args.predict_every == 1 else make_env(predictor, 1, args.max_steps)
     seeds = range(10_000 + args.seed, 10_000 + args.seed + args.eval_episodes)
     policies = {
-        "ppo": NormalizedPolicy(model, venv),
-        "scripted": ScriptedRetraction(ScriptedConfig(source="banet")),
-        "oracle": ScriptedRetraction(ScriptedConfig(source="oracle")),
-        "random": RandomPolicy(env.action_space, seed=args.seed),
+        "ppo": (env, NormalizedPolicy(model, venv)),
+        "scripted": (every_step, ScriptedRetraction(ScriptedConfig(source="banet"))),
+        "prior": (env, ScriptedRetraction(ScriptedConfig(source="prior"))),
+        "oracle": (env, ScriptedRetraction(ScriptedConfig(source="oracle"))),
+        "random": (env, RandomPolicy(env.action_space, seed=args.seed)),
     }
     results = {}
-    for name, policy in policies.items():
-        summary = evaluate(env, policy, seeds)
+    for name, (run_env, policy) in policies.items():
+        summary = evaluate(run_env, policy, seeds)
         results[name] = summary.success_rate
         print(summary.line(name))
     (out / "evaluation.json").write_text(json.dumps(results, indent=2))

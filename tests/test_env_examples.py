@@ -22,6 +22,16 @@ def test_train_ppo_small_saves_policy_curve_and_evaluation(run, tmp_path):
     for name in ("ppo_policy.zip", "vecnormalize.pkl", "learning_curve.png", "evaluation.json"):
         assert (tmp_path / name).stat().st_size > 0, name
     rates = json.loads((tmp_path / "evaluation.json").read_text())
-    assert set(rates) == {"ppo", "scripted", "oracle", "random"}
+    assert set(rates) == {"ppo", "scripted", "prior", "oracle", "random"}
     assert all(0.0 <= v <= 1.0 for v in rates.values())
     assert "ppo" in text and "random" in text
+    # Evaluating the saved policy again leaves the training run's monitor files as they were.
+    monitors = {p: p.read_bytes() for p in tmp_path.glob("*.monitor.csv")}
+    assert monitors
+    (tmp_path / "evaluation.json").unlink()
+    text = run(
+        "examples/train_ppo.py", "--small", "--untrained", "--eval-only", "--out", str(tmp_path)
+    )
+    assert "trained" not in text and "ppo" in text
+    assert json.loads((tmp_path / "evaluation.json").read_text()).keys() == rates.keys()
+    assert {p: p.read_bytes() for p in tmp_path.glob("*.monitor.csv")} == monitors
