@@ -24,7 +24,7 @@ would stretch and tear it).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -131,6 +131,13 @@ def resolved_source(info: dict, config: ScriptedConfig) -> str:
     return config.source
 
 
+def _probabilities(info: dict) -> np.ndarray:
+    """BA-Net's (N,) per-node probabilities from the wrapper's info, or a clear error."""
+    if "banet_probabilities" not in info:
+        raise ValueError("info: the banet source needs BANetObservation's banet_probabilities")
+    return np.asarray(info["banet_probabilities"], dtype=np.float64)
+
+
 def estimate_attachments(info: dict, mesh, config: ScriptedConfig) -> np.ndarray:
     """(N,) bool estimated attached surface nodes from the reset info (see `source`)."""
     source = resolved_source(info, config)
@@ -141,9 +148,7 @@ def estimate_attachments(info: dict, mesh, config: ScriptedConfig) -> np.ndarray
         if "attached" not in info:
             raise ValueError("info: the oracle source needs info['attached'] (reset info)")
         return np.asarray(info["attached"], dtype=bool) & surface
-    if "banet_probabilities" not in info:
-        raise ValueError("info: the banet source needs BANetObservation's banet_probabilities")
-    prob = np.asarray(info["banet_probabilities"], dtype=np.float64)
+    prob = _probabilities(info)
     est = (prob >= config.threshold) & surface
     if not est.any():  # nothing confident: take the most likely 5 % of the surface
         surf = np.flatnonzero(surface)
@@ -204,14 +209,13 @@ class ScriptedRetraction:
             raise ValueError("info: expected the reset info of TissueRetraction (with 'mesh')")
         self._mesh, cfg = info["mesh"], self.config
         banet = resolved_source(info, cfg) == "banet"
-        if banet and "banet_probabilities" not in info:
-            raise ValueError("info: the banet source needs BANetObservation's banet_probabilities")
+        if banet:
+            _probabilities(info)  # checked now, though the probe may not read it yet
         self._probing = banet and cfg.probe_lift > 0
-        if self._probing and cfg.probe_at == "camera":
-            est = camera_prior(self._mesh, camera_position(info), cfg.prior_share)
-        else:
-            est = estimate_attachments(info, self._mesh, cfg)
-        self.plan = plan_retraction(self._mesh, est, cfg)
+        first = cfg
+        if self._probing and cfg.probe_at == "camera":  # the probe goes where the prior says
+            first = replace(cfg, source="prior")
+        self.plan = plan_retraction(self._mesh, estimate_attachments(info, self._mesh, first), cfg)
         self.phase = "approach"
         self._index = 0
         self._lift_steps = 0

@@ -191,12 +191,13 @@ class ReplanningTestBench:
 
     def _make_twin(self, env) -> DigitalTwin:
         cfg = self.twin_config or TwinConfig(source="banet")
-        if self.twin_config is not None and self.config.first_estimate == "camera":
-            if cfg.source.startswith("banet"):
-                base = env.unwrapped
-                prior = camera_prior(base.mesh, base.camera.position, cfg.prior_share)
-                return DigitalTwin.from_env(env, cfg, probabilities=prior.astype(np.float64))
-        return DigitalTwin.from_env(env, cfg, probabilities=self._probabilities(env))
+        banet = self.twin_config is not None and cfg.source.startswith("banet")
+        if banet and self.config.first_estimate == "camera":
+            base = env.unwrapped
+            prob = camera_prior(base.mesh, base.camera.position, cfg.prior_share).astype(float)
+        else:
+            prob = self._probabilities(env)
+        return DigitalTwin.from_env(env, cfg, probabilities=prob)
 
     # ------------------------------------------------------------------ candidates
     def candidates(self, env, twin: DigitalTwin, visible=None) -> list[CandidatePlan]:
