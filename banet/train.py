@@ -1,9 +1,11 @@
 """Training BA-Net: a frozen `TrainConfig` and a `Trainer` with small overridable hooks.
 
 AdamW with a one-cycle learning rate (paper Section III-B), loss 1 - soft DSC + BCE, mixed
-precision on CUDA (bf16 where supported, else fp16 with a GradScaler), validation DSC and TPR each
-epoch, a checkpoint every epoch (model, optimizer, scheduler, scaler, epoch, config, history),
-written atomically, from which ``resume=True`` continues exactly where the run stopped.
+precision (on CUDA bf16 where supported, else fp16 with a GradScaler; bf16 on request on CPU),
+validation DSC and TPR each epoch, a checkpoint every epoch (model, optimizer, scheduler,
+scaler, epoch, config, history), written atomically, from which ``resume=True`` continues
+exactly where the run stopped. ``correspondence_noise`` perturbs the training inputs the way a
+registered correspondence would (`banet.augment`).
 
 Files in ``out_dir``: ``last.pt`` and ``last.optim-<epoch>.pt`` (the checkpoint, every epoch;
 the optimizer state in a file of its own keeps each under 16 MiB for the default model),
@@ -34,6 +36,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset
 
+from banet.augment import CorrespondenceNoise, NoiseConfig
 from banet.losses import DiceBCELoss
 from banet.metrics import dice_from_counts, summarize, tpr_from_counts
 from banet.model import UNet, UNetConfig, load_weights, save_weights
@@ -99,6 +102,10 @@ class TrainConfig:
     seed: int = 0
     init_weights: str = ""
     """Weights to start from (`save_weights` file or checkpoint) instead of a random init."""
+    correspondence_noise: float = 0.0
+    """Largest mean correspondence error (m) added to training inputs (`banet.augment`); 0: none."""
+    noise_share: float = 0.5
+    """Share of the training items that get correspondence noise."""
 
     def __post_init__(self) -> None:
         if isinstance(self.model, dict):
@@ -115,6 +122,8 @@ class TrainConfig:
             "output_prior": 0 < self.output_prior < 1,
             "threshold": 0 < self.threshold < 1,
             "num_workers": self.num_workers >= 0,
+            "correspondence_noise": 0 <= self.correspondence_noise < 0.05,
+            "noise_share": 0 < self.noise_share <= 1,
         }
         for name, ok in checks.items():
             if not ok:
@@ -123,8 +132,8 @@ class TrainConfig:
             raise ValueError(f"amp must be one of {_AMP}, got {self.amp!r}")
         if self.device not in ("cpu", "cuda"):
             raise ValueError(f"device must be 'cpu' or 'cuda', got {self.device!r}")
-        if self.device == "cpu" and self.amp in ("bf16", "fp16"):
-            raise ValueError(f"amp={self.amp!r}: mixed precision is for CUDA only; use 'off'")
+        if self.device == "cpu" and self.amp == "fp16":
+            raise ValueError("amp='fp16' is for CUDA only; on CPU use 'bf16' or 'off'")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -148,9 +157,11 @@ HELP = {
     "dice_smooth": "soft Dice smoothing term (voxels)",
     "output_prior": "initial probability of every voxel (head bias = its log-odds; ~ label share)",
     "threshold": "probability above which a cell counts as attached in the metrics",
-    "amp": "mixed precision on CUDA: auto (bf16 if supported, else fp16 + GradScaler), bf16, "
-    "fp16 or off; always off on CPU",
-    "channels_last": "channels-last (NDHWC) tensors on CUDA (2.5x faster epochs on an H200)",
+    "amp": "mixed precision: auto (on CUDA bf16 if supported, else fp16 + GradScaler; off on "
+    "CPU), bf16 (also on a CPU with AMX or AVX512-BF16: 2.8x faster steps on this project's "
+    "Xeon), fp16 (CUDA) or off",
+    "channels_last": "channels-last (NDHWC) tensors (2.5x faster epochs on an H200, 1.8x in "
+    "float32 on a Xeon CPU)",
     "compile": "torch.compile the network for training",
     "deterministic": "cuDNN deterministic algorithms on CUDA; off enables cudnn.benchmark "
     "(faster, not bitwise reproducible)",
@@ -162,6 +173,10 @@ HELP = {
     "init_weights": "start from these weights (best.pt or last.pt of an earlier run, or shipped "
     "weights) instead of a random initialization; the optimizer and the one-cycle schedule start "
     "afresh (a warm restart), and output_prior is not applied. Empty: random",
+    "correspondence_noise": "largest mean error (m) of a smooth random error field added to the "
+    "visible displacement of training inputs, which are splatted again (banet.augment), so that "
+    "the network tolerates registered correspondences (a few mm); 0: exact inputs",
+    "noise_share": "share of the training items that get correspondence noise",
 }
 
 
@@ -223,6 +238,9 @@ class Trainer:
         for name, ds in (("train_set", train_set), ("val_set", val_set)):
             self._check_dataset(name, ds, config.model)
         self.config = config
+        if config.correspondence_noise > 0:
+            noise = NoiseConfig(max_error=config.correspondence_noise, share=config.noise_share)
+            train_set = CorrespondenceNoise(train_set, noise)
         self.train_set, self.val_set = train_set, val_set
         self.out_dir = Path(out_dir)
         self.progress = progress
@@ -239,7 +257,7 @@ class Trainer:
         # (resuming, the checkpoint's weights replace the initial ones: init_weights unread)
         self._resuming = resume and self.last_path.exists()
         self.model = self.build_model().to(self.device)
-        if config.channels_last and self.device.type == "cuda":
+        if config.channels_last:
             self.model = self.model.to(memory_format=torch.channels_last_3d)
         self.net = torch.compile(self.model) if config.compile else self.model
         self.loss_fn = self.build_loss()
@@ -380,7 +398,9 @@ class Trainer:
         writer = self._tensorboard()
         c = self.config
         if c.preload:
-            for ds in (self.train_set, self.val_set):
+            # noisy training items change every epoch: only the validation set is held
+            kept = (self.val_set,) if c.correspondence_noise > 0 else (self.train_set, self.val_set)
+            for ds in kept:
                 if id(ds) not in self._preloaded:
                     self._preloaded[id(ds)] = _Preloaded(ds, self, tqdm)
         with self._cudnn_mode():
@@ -557,8 +577,10 @@ class Trainer:
 
     def _resolve_amp(self) -> torch.dtype | None:
         amp = self.config.amp
-        if self.device.type != "cuda" or amp == "off":
+        if amp == "off" or (amp == "auto" and self.device.type != "cuda"):
             return None
+        if self.device.type != "cuda":
+            return torch.bfloat16
         if amp == "auto":
             return torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
         return torch.bfloat16 if amp == "bf16" else torch.float16
@@ -572,7 +594,7 @@ class Trainer:
         nb = self.device.type == "cuda"
         x = batch["input"].to(self.device, non_blocking=nb).float()
         y = batch["label"].to(self.device, non_blocking=nb).float()
-        if self.config.channels_last and self.device.type == "cuda":
+        if self.config.channels_last:
             x = x.contiguous(memory_format=torch.channels_last_3d)
         return x, y
 

@@ -52,6 +52,21 @@ def test_training_reduces_the_loss(tmp_path):
     assert all(math.isfinite(v) for r in history for v in r.values())
 
 
+def test_bf16_on_cpu_learns_and_validates_in_bf16(tmp_path):
+    train, val = SyntheticBlobs(48, 16, seed=0), SyntheticBlobs(16, 16, seed=1)
+    trainer = Trainer(_config(epochs=4, amp="bf16"), train, val, tmp_path, progress=False)
+    assert trainer.amp_dtype == torch.bfloat16
+    with trainer._autocast():
+        out = trainer.net(train[0]["input"][None].float())
+    assert out.dtype == torch.bfloat16
+    before = trainer.evaluate()
+    history = trainer.fit()
+    assert history[-1]["val_loss"] < 0.9 * before["val_loss"]
+    assert all(math.isfinite(v) for r in history for v in r.values())
+    # auto stays float32 on CPU, so that CPU runs are the same on every CPU
+    assert Trainer(_config(), train, val, tmp_path / "auto", progress=False).amp_dtype is None
+
+
 def test_head_starts_at_the_output_prior(tmp_path):
     data = SyntheticBlobs(4, 16, seed=0)
     trainer = Trainer(_config(output_prior=0.01), data, data, tmp_path, progress=False)
@@ -140,7 +155,7 @@ def test_bad_datasets_and_configs(tmp_path):
     with pytest.raises(ValueError, match="label must have shape"):
         Trainer(_config(), good, WrongLabel(4, 16), tmp_path)
     with pytest.raises(ValueError, match="CUDA only"):
-        TrainConfig(amp="bf16")
+        TrainConfig(amp="fp16")
     with pytest.raises(ValueError, match="epochs"):
         TrainConfig(epochs=0)
     with pytest.raises(ValueError, match="output_prior"):
