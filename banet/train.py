@@ -158,10 +158,10 @@ HELP = {
     "output_prior": "initial probability of every voxel (head bias = its log-odds; ~ label share)",
     "threshold": "probability above which a cell counts as attached in the metrics",
     "amp": "mixed precision: auto (on CUDA bf16 if supported, else fp16 + GradScaler; off on "
-    "CPU), bf16 (also on a CPU with AMX or AVX512-BF16: 2.8x faster steps on this project's "
-    "Xeon), fp16 (CUDA) or off",
-    "channels_last": "channels-last (NDHWC) tensors (2.5x faster epochs on an H200, 1.8x in "
-    "float32 on a Xeon CPU)",
+    "CPU), bf16 (also on a CPU with AMX or AVX512-BF16: 1.6x faster steps than float32 "
+    "on this project's 2-core Xeon), fp16 (CUDA) or off",
+    "channels_last": "channels-last (NDHWC) tensors (2.5x faster epochs on an H200, 1.5x "
+    "faster float32 steps on a 2-core Xeon)",
     "compile": "torch.compile the network for training",
     "deterministic": "cuDNN deterministic algorithms on CUDA; off enables cudnn.benchmark "
     "(faster, not bitwise reproducible)",
