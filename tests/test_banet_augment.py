@@ -5,20 +5,15 @@ import dataclasses
 import numpy as np
 import pytest
 import torch
+from small_samples import SMALL
 
 from banet.augment import CorrespondenceNoise, NoiseConfig, noisy_input, smooth_error_field
 from banet.data import open_dataset
 from banet.generate import generate
 from banet.grid import GridSpec
 from banet.model import UNetConfig
-from banet.samples import SampleConfig
 from banet.synthetic import SyntheticBlobs
 from banet.train import TrainConfig, Trainer
-from dissect_env.tissue import TissueConfig
-
-SMALL = SampleConfig(
-    tissue=dataclasses.replace(TissueConfig(), radius=(0.016, 0.02), thickness=(0.006, 0.01))
-)
 
 
 @pytest.fixture(scope="module")

@@ -4,18 +4,14 @@ import dataclasses
 
 import numpy as np
 import pytest
+from small_samples import SMALL
 
 import banet.generate as gen
 from banet.data import open_dataset, split_positions
 from banet.grid import GridSpec
 from banet.samples import SampleConfig, SampleFailed, make_sample, sample_rng
 from banet.shards import Manifest, ShardReader, encode_shard
-from dissect_env.tissue import TetMesh, TissueConfig
-
-# Small tissues keep the solves fast; everything else is the paper's default.
-SMALL = SampleConfig(
-    tissue=dataclasses.replace(TissueConfig(), radius=(0.016, 0.02), thickness=(0.006, 0.01))
-)
+from dissect_env.tissue import TetMesh
 
 
 @pytest.fixture(scope="module")

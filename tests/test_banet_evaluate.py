@@ -1,20 +1,13 @@
 """`banet evaluate`: Table I metrics, baselines and report files on a tiny test set."""
 
-import dataclasses
-
 import numpy as np
 import pytest
 import torch
+from small_samples import SMALL
 
 from banet.evaluate import CONFIGS, evaluate, markdown_report, table_rows, write_report
 from banet.generate import generate
 from banet.model import UNet, UNetConfig, save_weights
-from banet.samples import SampleConfig
-from dissect_env.tissue import TissueConfig
-
-SMALL = SampleConfig(
-    tissue=dataclasses.replace(TissueConfig(), radius=(0.016, 0.02), thickness=(0.006, 0.01))
-)
 
 
 @pytest.fixture(scope="module")

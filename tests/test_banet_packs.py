@@ -5,6 +5,7 @@ import json
 
 import numpy as np
 import pytest
+from small_samples import SMALL
 
 import banet.generate as gen
 from banet.cli import main
@@ -21,15 +22,12 @@ from banet.packs import (
 )
 from banet.samples import SampleConfig, sample_rng
 from banet.shards import Manifest
-from dissect_env.tissue import TetMesh, TissueConfig, generate_tissue
+from dissect_env.tissue import TetMesh, generate_tissue
 
 # Small tissues solve fast; a wide keep-out around the attachments makes some attempts fail
 # (seed 11: attempts 0, 1, 4 and 6), so that both shards hold dropped attempts and the pack has
 # to find each sample's attempt.
-DROPPY = SampleConfig(
-    tissue=dataclasses.replace(TissueConfig(), radius=(0.016, 0.02), thickness=(0.006, 0.01)),
-    min_attached_distance=0.02,
-)
+DROPPY = dataclasses.replace(SMALL, min_attached_distance=0.02)
 
 
 @pytest.fixture(scope="module")
