@@ -98,6 +98,7 @@ def _drive(venv, n: int, steps: int, seed: int, warm: int = 3, on_warm=None) -> 
     reset_seconds = time.perf_counter() - t0
     policy.reset(obs, infos)
     done_steps = grasped = 0
+    newton = _NewtonStats()
     start = None
     step_seconds = 0.0
     for k in range(steps + warm):
@@ -114,13 +115,47 @@ def _drive(venv, n: int, steps: int, seed: int, warm: int = 3, on_warm=None) -> 
         if k >= warm:
             grasped += int(np.sum(infos.get("is_grasping", 0)))
             done_steps += n
+            newton.add(infos)
     return {
         "steps": done_steps,
         "grasped": grasped,
+        "newton": newton,
         "step_seconds": step_seconds,
         "total": time.perf_counter() - start,
         "first_reset": reset_seconds,
     }
+
+
+class _NewtonStats:
+    """Newton iterations of the solves in a run's steps: per solve, and the largest in each
+    vector step, which sets a batched solve's length (its tissues wait for the slowest)."""
+
+    def __init__(self) -> None:
+        self.converged: list[int] = []
+        self.failed: list[int] = []
+        self.step_max: list[int] = []
+
+    def add(self, infos: dict) -> None:
+        its = np.asarray(infos.get("newton_iterations", []), dtype=np.int64)
+        if its.size == 0 or not (its > 0).any():
+            return
+        ok = np.asarray(infos["solver_converged"], dtype=bool)
+        solved = its > 0
+        self.converged += its[solved & ok].tolist()
+        self.failed += its[solved & ~ok].tolist()
+        self.step_max.append(int(its.max()))
+
+    def line(self) -> str:
+        if not self.step_max:
+            return "  Newton iterations: no solves"
+        conv = np.asarray(self.converged or [0])
+        p50, p99 = np.percentile(conv, [50, 99])
+        return (
+            f"  Newton iterations: {len(self.converged)} converged solves (median {p50:.0f}, "
+            f"99th percentile {p99:.1f}, max {conv.max()}), {len(self.failed)} failed "
+            f"(median {np.median(self.failed) if self.failed else 0:.0f}); the largest per vector "
+            f"step: mean {np.mean(self.step_max):.1f}"
+        )
 
 
 def _print_totals(label: str, run: dict, vector_steps: int) -> None:
@@ -135,6 +170,24 @@ def _print_totals(label: str, run: dict, vector_steps: int) -> None:
         f"is the {steps // vector_steps} scripted policies, "
         f"{1e3 * (total - run['step_seconds']) / steps:.3f} ms per sub-env step)"
     )
+    print(run["newton"].line())
+
+
+def _solver_override(args) -> dict:
+    """The env's solver options with `--max-newton` as their iteration cap and `--cg-full`
+    (the CG's products over every tissue's rows), where given."""
+    changes = {}
+    if args.max_newton is not None:
+        changes["max_iterations"] = args.max_newton
+    if args.cg_full:
+        changes["cg_skip_idle"] = False
+    if not changes:
+        return {}
+    from dataclasses import replace
+
+    from dissect_env.envs.retraction import TissueRetractionConfig
+
+    return {"solver": replace(TissueRetractionConfig().solver, **changes)}
 
 
 def bench_vector(args) -> None:
@@ -151,6 +204,7 @@ def bench_vector(args) -> None:
         tissue_pool=args.tissue_pool,
         tissue_pool_seed=args.pool_seed,
         tissue_pool_workers=args.pool_workers,
+        **_solver_override(args),
     )
     if venv.tissue_pool is not None:
         print(
@@ -208,6 +262,7 @@ def bench_sharded(args) -> None:
         tissue_pool=args.tissue_pool,
         tissue_pool_seed=args.pool_seed,
         tissue_pool_workers=args.pool_workers,
+        **_solver_override(args),
     )
     print(
         f"{args.shards} shards of {venv.sizes[0]} sub-envs started in "
@@ -259,6 +314,18 @@ def main(argv: list[str] | None = None) -> None:
         type=int,
         default=1,
         help="vector env: worker processes, each a batched vector env (1: in this process)",
+    )
+    parser.add_argument(
+        "--max-newton",
+        type=int,
+        default=None,
+        metavar="N",
+        help="vector env: Newton iteration cap of the solves (default: the env's)",
+    )
+    parser.add_argument(
+        "--cg-full",
+        action="store_true",
+        help="CUDA: the CG's matrix products cover every tissue, idle ones too (as before)",
     )
     parser.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     parser.add_argument("--seed", type=int, default=0)

@@ -86,3 +86,27 @@ def test_cpu_equals_cuda():
         assert a.converged and b.converged, (a.message, b.message)
         scale = np.abs(a.displacement).max()
         assert np.abs(a.displacement - b.displacement).max() <= 1e-3 * scale
+
+
+_CUDA = pytest.mark.skipif(not wp.is_cuda_available(), reason="no CUDA device")
+
+
+@pytest.mark.parametrize("device", ["cpu", pytest.param("cuda", marks=_CUDA)])
+def test_cg_skipping_idle_tissues_gives_the_same_solutions(device):
+    """The batched CG with the idle tissues' rows skipped (the default) solves each tissue as
+    the full products do, and as the direct solver (CPU) does."""
+    cases = _cases()
+    meshes, mats, bcs = ([c[i] for c in cases] for i in range(3))
+    runs = {
+        skip: solve_batch(
+            meshes, mats, bcs, device=device, linear_solver="cg", cg_skip_idle=skip, rtol=1e-5
+        )
+        for skip in (True, False)
+    }
+    direct = solve_batch(meshes, mats, bcs, rtol=1e-5)
+    assert len({r.newton_iterations for r in runs[True]}) > 1  # tissues finish apart
+    for a, b, ref in zip(runs[True], runs[False], direct, strict=True):
+        assert a.converged and b.converged, (a.message, b.message)
+        scale = np.abs(ref.displacement).max()
+        assert np.abs(a.displacement - b.displacement).max() <= 1e-4 * scale
+        assert np.abs(a.displacement - ref.displacement).max() <= 1e-3 * scale

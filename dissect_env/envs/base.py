@@ -52,9 +52,12 @@ Vec3 = tuple[float, float, float]
 
 
 def _env_solver_options() -> SolverOptions:
-    # A 1e-3 relative residual is far below what the camera or the reward can tell apart, and a
-    # cap of 60 Newton iterations bounds the time of a step that cannot converge.
-    return SolverOptions(rtol=1e-3, max_iterations=60)
+    # A 1e-3 relative residual is far below what the camera or the reward can tell apart. The
+    # cap bounds the time of a step that cannot converge, which in a batched solve is every
+    # sub-env's time (the batch runs until its slowest tissue stops): over 3745 converged
+    # solves of the scripted policy (64 sub-envs x 60 steps, two pool and reset seeds) the
+    # median took 5 Newton iterations and the most 25, while the 16 that failed ran to the cap.
+    return SolverOptions(rtol=1e-3, max_iterations=30)
 
 
 @dataclass(frozen=True)

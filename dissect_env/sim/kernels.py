@@ -989,3 +989,38 @@ def block_diag_mv(
 ):
     n = wp.tid()
     z[n] = alpha * (inv[n] * x[n]) + beta * y[n]
+
+
+@wp.kernel
+def masked_block_mv(
+    offsets: wp.array(dtype=int),
+    columns: wp.array(dtype=int),
+    values: wp.array(dtype=wp.mat33),
+    node_tissue: wp.array(dtype=int),
+    active: wp.array(dtype=int),
+    x: wp.array(dtype=wp.vec3),
+    y: wp.array(dtype=wp.vec3),
+    z: wp.array(dtype=wp.vec3),
+    alpha: float,
+    beta: float,
+):
+    """z = alpha A x + beta y over the block rows of active tissues; z = beta y elsewhere
+    (where x is zero, so that this is still A x there). y may be z."""
+    n = wp.tid()
+    acc = wp.vec3()
+    if active[node_tissue[n]] != 0:
+        for k in range(offsets[n], offsets[n + 1]):
+            acc += values[k] * x[columns[k]]
+    out = alpha * acc
+    if beta != 0.0:
+        out = out + beta * y[n]
+    z[n] = out
+
+
+@wp.kernel
+def zero_idle_rows(
+    node_tissue: wp.array(dtype=int), active: wp.array(dtype=int), b: wp.array(dtype=wp.vec3)
+):
+    n = wp.tid()
+    if active[node_tissue[n]] == 0:
+        b[n] = wp.vec3()

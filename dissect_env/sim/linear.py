@@ -417,6 +417,11 @@ class WarpCGSolver(LinearSolver):
     One CG runs over the whole batch with per-tissue step sizes (`batch_offsets`); a tissue
     whose residual reaches its tolerance stops moving while the others go on. Iterations are
     counted for the batch as a whole. Works on CPU and CUDA.
+
+    With `skip_idle`, the tissues outside a solve's mask (those that take no Newton step in
+    this iteration) get a zero right-hand side, which CG leaves at zero, and the matrix
+    products skip their rows (`kernels.masked_block_mv`): in a batch whose tissues have
+    mostly converged, the few still iterating no longer pay for all the others' rows.
     """
 
     name = "cg"
@@ -431,10 +436,17 @@ class WarpCGSolver(LinearSolver):
         check_every: int = 10,
         use_cuda_graph: bool = True,
         force_permutation: bool = False,
+        skip_idle: bool = True,
     ):
         self.topo = topo
         self.device = device
+        self.skip_idle = bool(skip_idle)
         n = topo.num_nodes
+        counts = np.diff(topo.node_offsets)
+        self.node_tissue = wp.array(
+            np.repeat(np.arange(counts.size), counts).astype(np.int32), dtype=int, device=device
+        )
+        self.active = wp.ones(counts.size, dtype=int, device=device)
         rows = wp.array(topo.block_row, dtype=int, device=device)
         cols = wp.array(topo.cols, dtype=int, device=device)
         vals = wp.zeros(topo.num_blocks, dtype=wp.mat33, device=device)
@@ -463,6 +475,25 @@ class WarpCGSolver(LinearSolver):
         mat = self.matrix
 
         def a_mv(x, y, z, alpha, beta):
+            if self.skip_idle:
+                wp.launch(
+                    kernels.masked_block_mv,
+                    dim=n,
+                    device=device,
+                    inputs=[
+                        mat.offsets,
+                        mat.columns,
+                        mat.values,
+                        self.node_tissue,
+                        self.active,
+                        x,
+                        y,
+                        z,
+                        float(alpha),
+                        float(beta),
+                    ],
+                )
+                return
             if z.ptr != y.ptr and beta != 0.0:
                 wp.copy(src=y, dest=z)
             wps.bsr_mv(mat, x, z, alpha, beta)
@@ -519,6 +550,14 @@ class WarpCGSolver(LinearSolver):
         if rtol is not None:
             self.state._tol = float(rtol)  # read at every call by warp's CG
         wp.copy(self.rhs, rhs)
+        if self.skip_idle:
+            self.active.assign(np.asarray(mask, dtype=np.int32))
+            wp.launch(
+                kernels.zero_idle_rows,
+                dim=self.topo.num_nodes,
+                device=self.device,
+                inputs=[self.node_tissue, self.active, self.rhs],
+            )
         self.x.zero_()
         result = self.state(b=self.rhs, x=self.x)
         it = result[0]
@@ -534,8 +573,10 @@ def make_linear_solver(
     device,
     rtol: float = 1e-3,
     max_iterations: int = 2000,
+    skip_idle: bool = True,
 ) -> LinearSolver:
-    """Build the solver `name` ("auto", "direct", "superlu" or "cg") for `topo` on `device`."""
+    """Build the solver `name` ("auto", "direct", "superlu" or "cg") for `topo` on `device`
+    (`skip_idle`: see `WarpCGSolver`)."""
     dev = wp.get_device(device)
     if name == "auto":
         name = "cg" if dev.is_cuda else "direct"
@@ -546,5 +587,7 @@ def make_linear_solver(
     if name == "superlu":
         return SuperLUSolver(topo)
     if name == "cg":
-        return WarpCGSolver(topo, dev, rtol=rtol, max_iterations=max_iterations)
+        return WarpCGSolver(
+            topo, dev, rtol=rtol, max_iterations=max_iterations, skip_idle=skip_idle
+        )
     raise ValueError(f"linear_solver: expected 'auto', 'direct', 'superlu' or 'cg', got {name!r}")

@@ -130,6 +130,8 @@ class SolverOptions:
         cg_jump_factor: `cg_rtol` is multiplied by this in the first iteration of a load step
             (0.01 took the benchmark lift from 20 to 13 Newton and 1100 to 1020 CG iterations).
         cg_max_iterations: iteration cap of a CG solve.
+        cg_skip_idle: the CG's matrix products skip the tissues of a batch that take no
+            Newton step in an iteration (converged, or waiting); see `linear.WarpCGSolver`.
         rigid_start: where every constrained node moves and their motion is close to rigid
             (a tissue held only by the grasp), start from the whole tissue moved by the best
             rigid fit of that motion (see `dissect_env.sim.rigid`).
@@ -162,6 +164,7 @@ class SolverOptions:
     cg_forcing: bool = False
     cg_jump_factor: float = 0.01
     cg_max_iterations: int = 2000
+    cg_skip_idle: bool = True
     rigid_start: bool = True
     max_collapse_retries: int = 2
 
@@ -346,6 +349,7 @@ class Engine:
             d,
             rtol=options.cg_rtol,
             max_iterations=options.cg_max_iterations,
+            skip_idle=options.cg_skip_idle,
         )
         self.extrapolate = (
             not self.linear.reusable if options.extrapolate is None else options.extrapolate

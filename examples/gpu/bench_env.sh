@@ -1,19 +1,34 @@
 #!/usr/bin/env bash
-# After the pipeline (all 16 CPUs free): the vector env on CUDA, in one process and sharded over
-# worker processes. A small run first compiles the CUDA kernels once, so that the shards load
-# them from the cache instead of compiling them side by side.
+# After the pipeline (all 16 CPUs free): the vector env on CUDA. A small run first compiles the
+# CUDA kernels once, so that later runs (and shards) load them from the cache.
+# RUNS (default "sharded one"), in order:
+#   sharded  NUM_ENVS (1024) sub-envs in SHARDS (14) worker processes
+#   one      ONE_ENVS (256) sub-envs in one process, the defaults
+#   before   the same with the solver as before 2026-12-19: CG products over every tissue
+#            (--cg-full) and a 60-iteration Newton cap
+#   big      BIG_ENVS (1024) sub-envs in one process
 source "$(dirname "$0")/common.sh"
 T0=$(date +%s)
-# bench SECONDS ARGS...: bench_env.py on CUDA within SECONDS, if the call still has time left.
+# bench SECONDS OUTFILE ARGS...: bench_env.py on CUDA within SECONDS, if the call still has time.
 bench() {
-  local limit=$1; shift
+  local limit=$1 out=$2; shift 2
   if [ $(( $(date +%s) - T0 )) -ge ${STEP_LIMIT:-400} ]; then echo "skipped (no time left): $*"; return; fi
-  timeout $limit python3 examples/bench_env.py --vector --device ${DEV} "$@" 2>&1 | grep -v "^Module" | tail -8
+  timeout $limit python3 examples/bench_env.py --vector --device ${DEV} "$@" 2>&1 | grep -v "^Module" | tail -9 | tee "$out"
 }
+POOL_ARGS="--tissue-pool ${POOL:-256} --pool-workers ${POOL_WORKERS:-15}"
 log "compile the CUDA kernels"
-bench 120 --num-envs 4 --steps 15 --tissue-pool 4 | head -3
-log "vector env on CUDA, ${SHARDS:-14} shards"
-bench 240 --num-envs ${NUM_ENVS:-1024} --shards ${SHARDS:-14} --steps ${STEPS:-30} --tissue-pool ${POOL:-256} --pool-workers ${POOL_WORKERS:-15} | tee "$OUT/bench_env_sharded_cuda.txt"
-log "vector env on CUDA, one process"
-bench 150 --num-envs ${ONE_ENVS:-256} --steps ${STEPS_ONE:-10} --tissue-pool ${POOL:-256} --pool-workers ${POOL_WORKERS:-15} | tee "$OUT/bench_env_cuda.txt"
+bench 120 /dev/null --num-envs 4 --steps 15 --tissue-pool 4 | head -3
+for run in ${RUNS:-sharded one}; do
+  case $run in
+    sharded) log "vector env on CUDA, ${SHARDS:-14} shards"
+      bench 240 "$OUT/bench_env_sharded_cuda.txt" --num-envs ${NUM_ENVS:-1024} --shards ${SHARDS:-14} --steps ${STEPS:-30} $POOL_ARGS ;;
+    one) log "vector env on CUDA, one process"
+      bench 150 "$OUT/bench_env_cuda.txt" --num-envs ${ONE_ENVS:-256} --steps ${STEPS_ONE:-10} $POOL_ARGS ;;
+    before) log "vector env on CUDA, one process, the solver as before (--cg-full --max-newton 60)"
+      bench 150 "$OUT/bench_env_cuda_before.txt" --num-envs ${ONE_ENVS:-256} --steps ${STEPS_ONE:-10} $POOL_ARGS --cg-full --max-newton 60 ;;
+    big) log "vector env on CUDA, one process, ${BIG_ENVS:-1024} sub-envs"
+      bench 240 "$OUT/bench_env_cuda_big.txt" --num-envs ${BIG_ENVS:-1024} --steps ${STEPS_BIG:-10} $POOL_ARGS ;;
+    *) echo "RUNS: unknown run '$run' (expected sharded, one, before, big)" ;;
+  esac
+done
 log done
