@@ -92,6 +92,7 @@ import multiprocessing as mp
 import os
 import tempfile
 import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -916,22 +917,15 @@ def _random_weights_file(seed: int) -> str:
 
 
 def _init_worker(weights: str, device: str, threads: int) -> None:
-    # An initializer that raises makes the pool respawn the worker forever (a silent hang):
-    # keep the error and let the first task raise it, which ends the run with its cause.
-    try:
-        import torch
+    import torch
 
-        from banet.predict import AttachmentPredictor
+    from banet.predict import AttachmentPredictor
 
-        torch.set_num_threads(threads)
-        _WORKER["predictor"] = AttachmentPredictor.from_pretrained(weights, device=device)
-    except Exception as exc:
-        _WORKER["error"] = f"{type(exc).__name__}: {exc}"
+    torch.set_num_threads(threads)
+    _WORKER["predictor"] = AttachmentPredictor.from_pretrained(weights, device=device)
 
 
 def _group_task(args) -> tuple[int, GroupResult, tuple[str, ...]]:
-    if "error" in _WORKER:
-        raise RuntimeError(f"phantom worker set-up failed: {_WORKER['error']}")
     index, group, cfg, modes, device = args
     return index, run_group(group, cfg, _WORKER["predictor"], modes, device), modes
 
@@ -1057,11 +1051,13 @@ def run_experiment(
             path = str(shipped_weights_path()) if path is None else path
             threads = max(1, (os.cpu_count() or 1) // used)
             tasks = [(i, g, cfg, run_modes, device) for i, g, run_modes in todo]
-            with mp.get_context("spawn").Pool(
-                used, initializer=_init_worker, initargs=(path, device, threads)
+            # A worker whose set-up raises breaks the executor: every pending task then raises
+            # BrokenProcessPool (the worker's traceback is on stderr) instead of hanging.
+            with ProcessPoolExecutor(
+                used, mp.get_context("spawn"), _init_worker, (path, device, threads)
             ) as pool:
-                for i, result, run_modes in pool.imap_unordered(_group_task, tasks):
-                    finished(i, result, run_modes)
+                for future in as_completed([pool.submit(_group_task, t) for t in tasks]):
+                    finished(*future.result())
                     bar.update()
         bar.close()
     results = [merge_group_parts(g, [parts[i, m] for m in modes]) for i, g in enumerate(groups)]

@@ -53,20 +53,16 @@ def _needs_net(row: str) -> bool:
 
 
 def _init_worker(args) -> None:
-    """Per process: one env, and the predictor if a row needs it. A pool respawns a worker
-    whose initializer raises, forever: the error is kept for `_run` to raise instead."""
-    try:
-        import torch
+    """Per process: one env, and the predictor if a row needs it."""
+    import torch
 
-        from dissect_env.envs import TissueRetractionEnv
+    from dissect_env.envs import TissueRetractionEnv
 
-        torch.set_num_threads(1)
-        rows = [r for r in args.rows.split(",") if r]
-        _WORKER["env"] = TissueRetractionEnv(device=args.device)
-        _WORKER["first_estimate"] = args.first_estimate
-        _WORKER["predictor"] = _predictor(args) if any(map(_needs_net, rows)) else None
-    except Exception as exc:
-        _WORKER["error"] = f"{type(exc).__name__}: {exc}"
+    torch.set_num_threads(1)
+    rows = [r for r in args.rows.split(",") if r]
+    _WORKER["env"] = TissueRetractionEnv(device=args.device)
+    _WORKER["first_estimate"] = args.first_estimate
+    _WORKER["predictor"] = _predictor(args) if any(map(_needs_net, rows)) else None
 
 
 def _run(task):
@@ -75,8 +71,6 @@ def _run(task):
     from agents.testbench import BenchConfig, ReplanningTestBench
     from agents.twin import TwinConfig
 
-    if "error" in _WORKER:
-        raise RuntimeError(f"worker set-up failed: {_WORKER['error']}")
     row, seed, want_record = task
     env, predictor = _WORKER["env"], _WORKER["predictor"]
     cfg = None if row == "none" else TwinConfig(source=row)
@@ -166,12 +160,16 @@ def main(argv: list[str] | None = None) -> None:
         _report(args, rows, seeds, map(_run, tasks))
     else:
         import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
 
         if any(map(_needs_net, rows)):
             _predictor(args)  # a bad --weights fails here once, not in every worker
 
-        with mp.get_context("spawn").Pool(args.workers, _init_worker, (args,)) as pool:
-            _report(args, rows, seeds, pool.imap(_run, tasks))
+        # A worker whose set-up raises breaks the executor (BrokenProcessPool, the worker's
+        # traceback on stderr) rather than being respawned forever.
+        ctx = mp.get_context("spawn")
+        with ProcessPoolExecutor(args.workers, ctx, _init_worker, (args,)) as pool:
+            _report(args, rows, seeds, pool.map(_run, tasks))
     print(f"figure: {args.out} ({time.perf_counter() - start:.0f} s in all)")
 
 
