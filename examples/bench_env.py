@@ -174,13 +174,13 @@ def _print_totals(label: str, run: dict, vector_steps: int) -> None:
 
 
 def _solver_override(args) -> dict:
-    """The env's solver options with `--max-newton` as their iteration cap and `--cg-full`
-    (the CG's products over every tissue's rows), where given."""
+    """The env's solver options with `--solver-before` (the settings before 2026-12-19) and
+    `--max-newton` as their iteration cap, where given."""
     changes = {}
+    if args.solver_before:
+        changes.update(max_iterations=60, cg_skip_idle=False, cg_forcing=False)
     if args.max_newton is not None:
         changes["max_iterations"] = args.max_newton
-    if args.cg_full:
-        changes["cg_skip_idle"] = False
     if not changes:
         return {}
     from dataclasses import replace
@@ -323,9 +323,10 @@ def main(argv: list[str] | None = None) -> None:
         help="vector env: Newton iteration cap of the solves (default: the env's)",
     )
     parser.add_argument(
-        "--cg-full",
+        "--solver-before",
         action="store_true",
-        help="CUDA: the CG's matrix products cover every tissue, idle ones too (as before)",
+        help="the solver as before 2026-12-19: a 60-iteration Newton cap, a fixed CG tolerance "
+        "and CG products over every tissue, idle ones too",
     )
     parser.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     parser.add_argument("--seed", type=int, default=0)

@@ -125,10 +125,14 @@ class SolverOptions:
         cg_rtol: relative tolerance of the CG solves (the loosest one with `cg_forcing`).
         cg_min_rtol: the strictest CG tolerance `cg_forcing` may ask for.
         cg_forcing: choose each CG tolerance from the Newton residual (inexact Newton): about
-            the residual itself far from the solution, what the last step needs near it (off:
-            on the benchmark lift it cost 5 % more CG iterations than a fixed 0.1).
-        cg_jump_factor: `cg_rtol` is multiplied by this in the first iteration of a load step
-            (0.01 took the benchmark lift from 20 to 13 Newton and 1100 to 1020 CG iterations).
+            the residual itself far from the solution, what the last step needs near it. On:
+            with a fixed 0.1 instead, Newton stalled on lifts against a contact (the circle
+            phantom's 10 mm lifts: 6 of its 18 grasps ran to 200 iterations, each of the three
+            tried converged in 30-37 with forcing), which on the benchmark lift, without
+            contact, saves 5 % of the CG iterations.
+        cg_jump_factor: without `cg_forcing`, `cg_rtol` is multiplied by this in the first
+            iteration of a load step (0.01 took the benchmark lift from 20 to 13 Newton and
+            1100 to 1020 CG iterations).
         cg_max_iterations: iteration cap of a CG solve.
         cg_skip_idle: the CG's matrix products skip the tissues of a batch that take no
             Newton step in an iteration (converged, or waiting); see `linear.WarpCGSolver`.
@@ -161,7 +165,7 @@ class SolverOptions:
     linear_solver: str = "auto"
     cg_rtol: float = 0.1
     cg_min_rtol: float = 1e-4
-    cg_forcing: bool = False
+    cg_forcing: bool = True
     cg_jump_factor: float = 0.01
     cg_max_iterations: int = 2000
     cg_skip_idle: bool = True

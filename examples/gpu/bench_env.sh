@@ -4,8 +4,8 @@
 # RUNS (default "sharded one"), in order:
 #   sharded  NUM_ENVS (1024) sub-envs in SHARDS (14) worker processes
 #   one      ONE_ENVS (256) sub-envs in one process, the defaults
-#   before   the same with the solver as before 2026-12-19: CG products over every tissue
-#            (--cg-full) and a 60-iteration Newton cap
+#   before   the same with the solver as before 2026-12-19 (--solver-before: a 60-iteration
+#            Newton cap, a fixed CG tolerance, CG products over every tissue)
 #   big      BIG_ENVS (1024) sub-envs in one process
 source "$(dirname "$0")/common.sh"
 T0=$(date +%s)
@@ -24,8 +24,8 @@ for run in ${RUNS:-sharded one}; do
       bench 240 "$OUT/bench_env_sharded_cuda.txt" --num-envs ${NUM_ENVS:-1024} --shards ${SHARDS:-14} --steps ${STEPS:-30} $POOL_ARGS ;;
     one) log "vector env on CUDA, one process"
       bench 150 "$OUT/bench_env_cuda.txt" --num-envs ${ONE_ENVS:-256} --steps ${STEPS_ONE:-10} $POOL_ARGS ;;
-    before) log "vector env on CUDA, one process, the solver as before (--cg-full --max-newton 60)"
-      bench 150 "$OUT/bench_env_cuda_before.txt" --num-envs ${ONE_ENVS:-256} --steps ${STEPS_ONE:-10} $POOL_ARGS --cg-full --max-newton 60 ;;
+    before) log "vector env on CUDA, one process, the solver as before (--solver-before)"
+      bench 150 "$OUT/bench_env_cuda_before.txt" --num-envs ${ONE_ENVS:-256} --steps ${STEPS_ONE:-10} $POOL_ARGS --solver-before ;;
     big) log "vector env on CUDA, one process, ${BIG_ENVS:-1024} sub-envs"
       bench 240 "$OUT/bench_env_cuda_big.txt" --num-envs ${BIG_ENVS:-1024} --steps ${STEPS_BIG:-10} $POOL_ARGS ;;
     *) echo "RUNS: unknown run '$run' (expected sharded, one, before, big)" ;;
