@@ -21,6 +21,7 @@ once the solves run on the GPU. Timings on a shared machine are noisy.
 from __future__ import annotations
 
 import argparse
+import ast
 import time
 
 import numpy as np
@@ -174,13 +175,18 @@ def _print_totals(label: str, run: dict, vector_steps: int) -> None:
 
 
 def _solver_override(args) -> dict:
-    """The env's solver options with `--solver-before` (the settings before 2026-12-19) and
-    `--max-newton` as their iteration cap, where given."""
+    """The env's solver options with `--solver-before` (the settings before 2026-12-19),
+    `--max-newton` as their iteration cap and each `--solver-option`, where given."""
     changes = {}
     if args.solver_before:
         changes.update(max_iterations=60, cg_skip_idle=False, cg_forcing=False)
     if args.max_newton is not None:
         changes["max_iterations"] = args.max_newton
+    for item in args.solver_option:
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise SystemExit(f"--solver-option: expected KEY=VALUE, got {item!r}")
+        changes[key] = ast.literal_eval(value)
     if not changes:
         return {}
     from dataclasses import replace
@@ -327,6 +333,13 @@ def main(argv: list[str] | None = None) -> None:
         action="store_true",
         help="the solver as before 2026-12-19: a 60-iteration Newton cap, a fixed CG tolerance "
         "and CG products over every tissue, idle ones too",
+    )
+    parser.add_argument(
+        "--solver-option",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="a SolverOptions field for the env's solves, e.g. cg_forcing=False (repeatable)",
     )
     parser.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     parser.add_argument("--seed", type=int, default=0)

@@ -6,6 +6,7 @@
 #   one      ONE_ENVS (256) sub-envs in one process, the defaults
 #   before   the same with the solver as before 2026-12-19 (--solver-before: a 60-iteration
 #            Newton cap, a fixed CG tolerance, CG products over every tissue)
+#   noforce  ONE_ENVS in one process with a fixed CG tolerance (cg_forcing=False)
 #   big      BIG_ENVS (1024) sub-envs in one process
 source "$(dirname "$0")/common.sh"
 T0=$(date +%s)
@@ -26,9 +27,11 @@ for run in ${RUNS:-sharded one}; do
       bench 150 "$OUT/bench_env_cuda.txt" --num-envs ${ONE_ENVS:-256} --steps ${STEPS_ONE:-10} $POOL_ARGS ;;
     before) log "vector env on CUDA, one process, the solver as before (--solver-before)"
       bench 150 "$OUT/bench_env_cuda_before.txt" --num-envs ${ONE_ENVS:-256} --steps ${STEPS_ONE:-10} $POOL_ARGS --solver-before ;;
+    noforce) log "vector env on CUDA, one process, a fixed CG tolerance (cg_forcing=False)"
+      bench 150 "$OUT/bench_env_cuda_noforce.txt" --num-envs ${ONE_ENVS:-256} --steps ${STEPS_ONE:-10} $POOL_ARGS --solver-option cg_forcing=False ;;
     big) log "vector env on CUDA, one process, ${BIG_ENVS:-1024} sub-envs"
       bench 240 "$OUT/bench_env_cuda_big.txt" --num-envs ${BIG_ENVS:-1024} --steps ${STEPS_BIG:-10} $POOL_ARGS ;;
-    *) echo "RUNS: unknown run '$run' (expected sharded, one, before, big)" ;;
+    *) echo "RUNS: unknown run '$run' (expected sharded, one, before, noforce, big)" ;;
   esac
 done
 log done
