@@ -34,3 +34,8 @@ def test_cli_material_choices_match_the_simulator():
 def test_bench_lifts_runs(run):
     text = run("examples/bench_lifts.py", "--seeds", "2", "--models", "neohookean_log")
     assert "2/2 lifts converged" in text
+
+
+def test_phantom_solves_counts_the_lifts(run):
+    text = run("examples/phantom_solves.py", "--phantoms", "drop", "--groups", "1")
+    assert "drop: 0 of 18 lift solves failed" in text
