@@ -20,7 +20,7 @@ when a new view gives a new prediction. `save`/`restore` let a planner try a pla
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -28,12 +28,6 @@ from agents.prior import camera_prior
 from dissect_env.envs.geometry import GreenStrain, dissection_line, exposure_groups
 from dissect_env.sensing import Scene, board
 from dissect_env.sim import BoundaryConditions, StaticSolver
-
-# Newton cap of a twin built from an env. The env's own cap is low because in a batched solve
-# the slowest tissue sets every sub-env's time; a twin solves alone, and its Zero and All
-# problems, which the env never poses, can take longer than the env's (All stalls and halves
-# its load step within the first grasped steps of seed 0).
-TWIN_MAX_ITERATIONS = 60
 
 SOURCES = ("banet", "banet_weighted", "zero", "all", "prior", "oracle")
 
@@ -127,8 +121,7 @@ class DigitalTwin:
         underside: (N,) bool contact surface of the flap (where a dissection line can be).
         probabilities, attached: BA-Net's per-node probabilities / the ground truth, as the
             source needs.
-        solver_options: Newton settings (`from_env`: the env's, so that an oracle twin matches
-            it, with a cap of at least `TWIN_MAX_ITERATIONS`).
+        solver_options: Newton settings (the env's, so that an oracle twin matches it).
         jaw_radius: nodes within it of the tip are grasped by a simulated grasp.
         exposure_radius: as the env's (a line node counts as exposed when a free underside node
             this close to it is seen).
@@ -190,9 +183,7 @@ class DigitalTwin:
             base.ground_truth.underside,
             probabilities=probabilities,
             attached=attached,
-            solver_options=replace(
-                cfg.solver, max_iterations=max(cfg.solver.max_iterations, TWIN_MAX_ITERATIONS)
-            ),
+            solver_options=cfg.solver,
             jaw_radius=cfg.jaw_radius,
             exposure_radius=getattr(cfg, "exposure_radius", 0.008),
             camera=base.camera,

@@ -1056,9 +1056,13 @@ def run_experiment(
             with ProcessPoolExecutor(
                 used, mp.get_context("spawn"), _init_worker, (path, device, threads)
             ) as pool:
-                for future in as_completed([pool.submit(_group_task, t) for t in tasks]):
-                    finished(*future.result())
-                    bar.update()
+                try:
+                    for future in as_completed([pool.submit(_group_task, t) for t in tasks]):
+                        finished(*future.result())
+                        bar.update()
+                except BaseException:
+                    pool.shutdown(wait=False, cancel_futures=True)  # not the other groups too
+                    raise
         bar.close()
     results = [merge_group_parts(g, [parts[i, m] for m in modes]) for i, g in enumerate(groups)]
     if random_weights:

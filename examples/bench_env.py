@@ -48,7 +48,7 @@ def bench_single(args) -> None:
     from agents.scripted import ScriptedConfig, ScriptedRetraction
     from dissect_env.envs import TissueRetractionEnv
 
-    env = TissueRetractionEnv(device=args.device)
+    env = TissueRetractionEnv(device=args.device, **_solver_override(args))
     timers = {name: _Timer(env, name) for name in ("_solve", "_move_tool", "_observe")}
     policy = ScriptedRetraction(ScriptedConfig(source="oracle"))
     obs, info = env.reset(seed=args.seed)  # warm-up: kernels load, caches fill
@@ -138,13 +138,14 @@ class _NewtonStats:
 
     def add(self, infos: dict) -> None:
         its = np.asarray(infos.get("newton_iterations", []), dtype=np.int64)
-        if its.size == 0 or not (its > 0).any():
+        if its.size == 0:
             return
         ok = np.asarray(infos["solver_converged"], dtype=bool)
-        solved = its > 0
+        solved = (its > 0) | ~ok  # a solve that raised reports 0 iterations, not converged
         self.converged += its[solved & ok].tolist()
         self.failed += its[solved & ~ok].tolist()
-        self.step_max.append(int(its.max()))
+        if solved.any():
+            self.step_max.append(int(its.max()))
 
     def line(self) -> str:
         if not self.step_max:
@@ -186,7 +187,7 @@ def _solver_override(args) -> dict:
         key, sep, value = item.partition("=")
         if not sep:
             raise SystemExit(f"--solver-option: expected KEY=VALUE, got {item!r}")
-        changes[key] = ast.literal_eval(value)
+        changes[key] = _literal(value)
     if not changes:
         return {}
     from dataclasses import replace
@@ -293,6 +294,14 @@ def bench_sharded(args) -> None:
     )
 
 
+def _literal(text: str):
+    """A Python literal (False, 0.01, 'cg'), or the bare text as a string (cg)."""
+    try:
+        return ast.literal_eval(text)
+    except (ValueError, SyntaxError):
+        return text
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description="TissueRetraction-v0 steps per second.")
     parser.add_argument("--device", default="cpu", help="cpu or cuda (FEM and ray casting)")
@@ -326,7 +335,7 @@ def main(argv: list[str] | None = None) -> None:
         type=int,
         default=None,
         metavar="N",
-        help="vector env: Newton iteration cap of the solves (default: the env's)",
+        help="Newton iteration cap of the env's solves (default: the env's)",
     )
     parser.add_argument(
         "--solver-before",

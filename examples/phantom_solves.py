@@ -18,6 +18,14 @@ import ast
 import time
 
 
+def _literal(text: str):
+    """A Python literal (False, 0.01, 'cg'), or the bare text as a string (cg)."""
+    try:
+        return ast.literal_eval(text)
+    except (ValueError, SyntaxError):
+        return text
+
+
 def main(argv: list[str] | None = None) -> None:
     from banet.phantom_experiment import (
         ExperimentConfig,
@@ -43,7 +51,7 @@ def main(argv: list[str] | None = None) -> None:
         key, sep, value = item.partition("=")
         if not sep:
             raise SystemExit(f"--option: expected KEY=VALUE, got {item!r}")
-        options[key] = ast.literal_eval(value)
+        options[key] = _literal(value)
     names = [p for p in args.phantoms.split(",") if p]
     unknown = sorted(set(names) - set(PHANTOMS))
     if unknown:

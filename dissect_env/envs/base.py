@@ -52,12 +52,11 @@ Vec3 = tuple[float, float, float]
 
 
 def _env_solver_options() -> SolverOptions:
-    # A 1e-3 relative residual is far below what the camera or the reward can tell apart. The
-    # cap bounds the time of a step that cannot converge, which in a batched solve is every
-    # sub-env's time (the batch runs until its slowest tissue stops): over 3745 converged
-    # solves of the scripted policy (64 sub-envs x 60 steps, two pool and reset seeds) the
-    # median took 5 Newton iterations and the most 25, while the 16 that failed ran to the cap.
-    return SolverOptions(rtol=1e-3, max_iterations=30)
+    # A 1e-3 relative residual is far below what the camera or the reward can tell apart, and a
+    # cap of 60 Newton iterations bounds the time of a step that cannot converge. (A cap of 30
+    # loses no converged solve with the direct solver, but with the CG that CUDA uses some
+    # converge only after 30-56 iterations: 22 failures in 744 scripted-policy solves against 8.)
+    return SolverOptions(rtol=1e-3, max_iterations=60)
 
 
 @dataclass(frozen=True)

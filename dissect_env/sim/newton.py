@@ -125,11 +125,11 @@ class SolverOptions:
         cg_rtol: relative tolerance of the CG solves (the loosest one with `cg_forcing`).
         cg_min_rtol: the strictest CG tolerance `cg_forcing` may ask for.
         cg_forcing: choose each CG tolerance from the Newton residual (inexact Newton): about
-            the residual itself far from the solution, what the last step needs near it. On:
-            with a fixed 0.1 instead, Newton stalled on lifts against a contact (the circle
-            phantom's 10 mm lifts: 6 of its 18 grasps ran to 200 iterations, each of the three
-            tried converged in 30-37 with forcing), which on the benchmark lift, without
-            contact, saves 5 % of the CG iterations.
+            the residual itself far from the solution, what the last step needs near it. On by
+            default: with a fixed 0.1 instead, Newton stalled on lifts against a contact (on
+            the circle phantom, 6 of 18 grasps stalled at their 10 mm lift, 200 iterations;
+            with forcing all 108 lift solves converged). The fixed 0.1 needed 5 % fewer CG
+            iterations on the benchmark lift, which has no contact.
         cg_jump_factor: without `cg_forcing`, `cg_rtol` is multiplied by this in the first
             iteration of a load step (0.01 took the benchmark lift from 20 to 13 Newton and
             1100 to 1020 CG iterations).
