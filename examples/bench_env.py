@@ -21,7 +21,6 @@ once the solves run on the GPU. Timings on a shared machine are noisy.
 from __future__ import annotations
 
 import argparse
-import ast
 import time
 
 import numpy as np
@@ -183,11 +182,12 @@ def _solver_override(args) -> dict:
         changes.update(max_iterations=60, cg_skip_idle=False, cg_forcing=False)
     if args.max_newton is not None:
         changes["max_iterations"] = args.max_newton
-    for item in args.solver_option:
-        key, sep, value = item.partition("=")
-        if not sep:
-            raise SystemExit(f"--solver-option: expected KEY=VALUE, got {item!r}")
-        changes[key] = _literal(value)
+    from dissect_env.sim.newton import parse_solver_options
+
+    try:
+        changes.update(parse_solver_options(args.solver_option, "--solver-option"))
+    except ValueError as exc:
+        raise SystemExit(str(exc)) from exc
     if not changes:
         return {}
     from dataclasses import replace
@@ -292,14 +292,6 @@ def bench_sharded(args) -> None:
         f"  autoresets: {resets}; solver rebuilds: {sum(d['solver_builds'] for d in delta)}; "
         f"batched FEM solve per shard: {100 * min(solve):.1f}-{100 * max(solve):.1f} % of the time"
     )
-
-
-def _literal(text: str):
-    """A Python literal (False, 0.01, 'cg'), or the bare text as a string (cg)."""
-    try:
-        return ast.literal_eval(text)
-    except (ValueError, SyntaxError):
-        return text
 
 
 def main(argv: list[str] | None = None) -> None:

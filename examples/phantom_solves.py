@@ -14,16 +14,7 @@ phantoms' contact-heavy lifts, on CPU or CUDA:
 from __future__ import annotations
 
 import argparse
-import ast
 import time
-
-
-def _literal(text: str):
-    """A Python literal (False, 0.01, 'cg'), or the bare text as a string (cg)."""
-    try:
-        return ast.literal_eval(text)
-    except (ValueError, SyntaxError):
-        return text
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -35,6 +26,7 @@ def main(argv: list[str] | None = None) -> None:
         rest_equilibrium,
     )
     from dissect_env.sim import StaticSolver
+    from dissect_env.sim.newton import parse_solver_options
     from dissect_env.tissue.phantoms import PHANTOMS
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -46,12 +38,10 @@ def main(argv: list[str] | None = None) -> None:
         "--option", action="append", default=[], metavar="KEY=VALUE", help="a SolverOptions field"
     )
     args = parser.parse_args(argv)
-    options = {"linear_solver": args.linear_solver}
-    for item in args.option:
-        key, sep, value = item.partition("=")
-        if not sep:
-            raise SystemExit(f"--option: expected KEY=VALUE, got {item!r}")
-        options[key] = _literal(value)
+    try:
+        options = {"linear_solver": args.linear_solver, **parse_solver_options(args.option)}
+    except ValueError as exc:
+        raise SystemExit(str(exc)) from exc
     names = [p for p in args.phantoms.split(",") if p]
     unknown = sorted(set(names) - set(PHANTOMS))
     if unknown:

@@ -236,3 +236,13 @@ def test_random_tissue_lift_with_level_and_sparse_direct_solvers():
     b = StaticSolver(mesh, mat, linear_solver="superlu").solve(bcs)
     assert a.converged and b.converged, (a.message, b.message)
     assert np.abs(a.displacement - b.displacement).max() < 1e-3 * 0.04
+
+
+def test_parse_solver_options_reads_literals_and_bare_words_and_names_the_flag():
+    from dissect_env.sim.newton import parse_solver_options
+
+    got = parse_solver_options(["cg_forcing=False", "cg_rtol=0.01", "linear_solver=cg"])
+    assert got == {"cg_forcing": False, "cg_rtol": 0.01, "linear_solver": "cg"}
+    for bad in ("cg_forcing", "no_such_field=1"):
+        with pytest.raises(ValueError, match="--solver-option"):
+            parse_solver_options([bad], "--solver-option")

@@ -66,7 +66,8 @@ projection flags and convergence; a converged tissue drops out of the launches.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import ast
+from dataclasses import dataclass, fields
 
 import numpy as np
 import warp as wp
@@ -202,6 +203,23 @@ class SolverOptions:
                 f"linear_solver: expected 'auto', 'direct', 'superlu' or 'cg', got "
                 f"{self.linear_solver!r}"
             )
+
+
+def parse_solver_options(items, flag: str = "--option") -> dict:
+    """SolverOptions fields from command-line KEY=VALUE items: a Python literal (False, 0.01,
+    'cg') or else the bare text (cg). Raises ValueError naming `flag` for a malformed item or a
+    key that is not a field."""
+    names = [f.name for f in fields(SolverOptions)]
+    out = {}
+    for item in items:
+        key, sep, text = str(item).partition("=")
+        if not sep or key not in names:
+            raise ValueError(f"{flag}: expected KEY=VALUE with KEY one of {names}, got {item!r}")
+        try:
+            out[key] = ast.literal_eval(text)
+        except (ValueError, SyntaxError):
+            out[key] = text
+    return out
 
 
 @dataclass
