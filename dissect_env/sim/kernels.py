@@ -1015,12 +1015,3 @@ def masked_block_mv(
     if beta != 0.0:
         out = out + beta * y[n]
     z[n] = out
-
-
-@wp.kernel
-def zero_idle_rows(
-    node_tissue: wp.array(dtype=int), active: wp.array(dtype=int), b: wp.array(dtype=wp.vec3)
-):
-    n = wp.tid()
-    if active[node_tissue[n]] == 0:
-        b[n] = wp.vec3()

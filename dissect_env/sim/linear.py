@@ -2,10 +2,11 @@
 
 A solver sees the assembled 3x3-block matrix (a Warp array of block values in the layout of
 `assembly.Topology`, rows and columns of constrained nodes replaced by identity) and a
-right-hand side that is zero on constrained nodes. `factorize` prepares a tissue's matrix (a
-factorization, or a preconditioner), `solve` then solves with it; the Newton engine may call
-`solve` several times per `factorize` (chord steps) when that is cheaper. Tissues of a batch are
-independent subsystems and are treated as such.
+right-hand side that is zero on constrained nodes and on every node of a tissue outside the
+solve's mask (the engine's `kernels.newton_rhs` writes it so). `factorize` prepares a tissue's
+matrix (a factorization, or a preconditioner), `solve` then solves with it; the Newton engine
+may call `solve` several times per `factorize` (chord steps) when that is cheaper. Tissues of a
+batch are independent subsystems and are treated as such.
 
 Measured on this project's 2-core shared CPU (timings +-30 % with the other jobs on it) with
 ``examples/bench_sim.py --compare-linear``: the benchmark tissue (box slab 0.12 x 0.08 x 0.01 m,
@@ -80,7 +81,7 @@ class LinearSolver:
         self, rhs: wp.array, x: wp.array, mask: np.ndarray, rtol: float | None = None
     ) -> tuple[np.ndarray, np.ndarray]:
         """x = K^-1 rhs for the tissues in `mask` (iterative solvers to relative residual
-        `rtol`); returns (iterations (T,), ok (T,))."""
+        `rtol`; rhs is zero on the tissues outside `mask`); returns (iterations (T,), ok (T,))."""
         raise NotImplementedError
 
 
@@ -418,10 +419,11 @@ class WarpCGSolver(LinearSolver):
     whose residual reaches its tolerance stops moving while the others go on. Iterations are
     counted for the batch as a whole. Works on CPU and CUDA.
 
-    With `skip_idle`, the tissues outside a solve's mask (those that take no Newton step in
-    this iteration) get a zero right-hand side, which CG leaves at zero, and the matrix
-    products skip their rows (`kernels.masked_block_mv`): in a batch whose tissues have
-    mostly converged, the few still iterating no longer pay for all the others' rows.
+    With `skip_idle`, the matrix products skip the rows of the tissues outside a solve's mask
+    (those that take no Newton step in this iteration; `kernels.masked_block_mv`): their
+    right-hand side is zero (see `LinearSolver.solve`), which CG leaves at zero, so in a batch
+    whose tissues have mostly converged the few still iterating no longer pay for all the
+    others' rows.
     """
 
     name = "cg"
@@ -552,12 +554,6 @@ class WarpCGSolver(LinearSolver):
         wp.copy(self.rhs, rhs)
         if self.skip_idle:
             self.active.assign(np.asarray(mask, dtype=np.int32))
-            wp.launch(
-                kernels.zero_idle_rows,
-                dim=self.topo.num_nodes,
-                device=self.device,
-                inputs=[self.node_tissue, self.active, self.rhs],
-            )
         self.x.zero_()
         result = self.state(b=self.rhs, x=self.x)
         it = result[0]
