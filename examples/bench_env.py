@@ -16,6 +16,8 @@ once the solves run on the GPU. Timings on a shared machine are noisy.
         --tissue-pool 256 --pool-workers 15
     python examples/bench_env.py --vector --num-envs 1024 --shards 8 --device cuda \
         --tissue-pool 256 --pool-workers 15             # 8 worker processes
+    python examples/bench_env.py --vector --num-envs 1024 --shards 14 --central \
+        --device cuda --keep-tissues --tissue-pool 256 --pool-workers 15   # one GPU solve
 """
 
 from __future__ import annotations
@@ -269,15 +271,26 @@ def bench_sharded(args) -> None:
         tissue_pool=args.tissue_pool,
         tissue_pool_seed=args.pool_seed,
         tissue_pool_workers=args.pool_workers,
+        central_solve=args.central,
         **_solver_override(args),
     )
     print(
-        f"{args.shards} shards of {venv.sizes[0]} sub-envs started in "
+        f"{args.shards} shards of {venv.sizes[0]} sub-envs"
+        f"{' (the FEM solved here, the rest on CPU in the shards)' if args.central else ''}"
+        f" started in "
         f"{time.perf_counter() - t0:.1f} s"
     )
     before: list[dict] = []
+    slots = venv.slots
+
+    def on_warm():
+        before.extend(venv.stats())
+        if slots is not None:
+            slots.solve_seconds = slots.build_seconds = 0.0
+            slots.builds = 0
+
     try:
-        run = _drive(venv, n, args.steps, args.seed, on_warm=lambda: before.extend(venv.stats()))
+        run = _drive(venv, n, args.steps, args.seed, on_warm=on_warm)
         after = venv.stats()
     finally:
         venv.close()
@@ -288,9 +301,21 @@ def bench_sharded(args) -> None:
     delta = [{k: a[k] - b[k] for k in a} for a, b in zip(after, before, strict=True)]
     resets = sum(d["resets"] for d in delta)
     solve = [d["solve_seconds"] / total for d in delta]
+    if slots is None:
+        print(
+            f"  autoresets: {resets}; solver rebuilds: {sum(d['solver_builds'] for d in delta)}; "
+            f"batched FEM solve per shard: {100 * min(solve):.1f}-{100 * max(solve):.1f} % of "
+            "the time"
+        )
+        return
+    builds = max(slots.builds, 1)
     print(
-        f"  autoresets: {resets}; solver rebuilds: {sum(d['solver_builds'] for d in delta)}; "
-        f"batched FEM solve per shard: {100 * min(solve):.1f}-{100 * max(solve):.1f} % of the time"
+        f"  autoresets: {resets}; the parent's batched FEM solve of all {n} sub-envs: "
+        f"{100 * slots.solve_seconds / total:.1f} % of the time "
+        f"({1e3 * slots.solve_seconds / args.steps:.1f} ms a vector step), rebuilds: "
+        f"{slots.builds} ({1e3 * slots.build_seconds / builds:.1f} ms each, "
+        f"{100 * slots.build_seconds / total:.1f} % of the time); the shards waited for it "
+        f"{100 * min(solve):.1f}-{100 * max(solve):.1f} % of the time"
     )
 
 
@@ -323,6 +348,12 @@ def main(argv: list[str] | None = None) -> None:
         help="vector env: worker processes, each a batched vector env (1: in this process)",
     )
     parser.add_argument(
+        "--central",
+        action="store_true",
+        help="with --shards: solve the FEM of all shards in this process, one batch on "
+        "--device, the shards running the rest on the CPU",
+    )
+    parser.add_argument(
         "--max-newton",
         type=int,
         default=None,
@@ -348,6 +379,8 @@ def main(argv: list[str] | None = None) -> None:
     import torch
 
     torch.set_num_threads(max(1, args.threads))
+    if args.central and args.shards < 2:
+        raise SystemExit("--central: expected --shards 2 or more")
     if args.vector:
         bench_vector(args)
     else:

@@ -48,12 +48,16 @@ def test_concat_infos_places_values_and_masks_by_sub_env():
     np.testing.assert_array_equal(out["_only_b"], [False, False, True])
 
 
-def test_sharded_env_runs_the_episodes_of_the_unsharded_env(pool):
+@pytest.mark.parametrize("central", [False, True], ids=["own-solves", "central-solve"])
+def test_sharded_env_runs_the_episodes_of_the_unsharded_env(pool, central):
     """Four sub-envs in two worker processes step through the same grasps, solves,
-    autoresets and rewards as the same four in one process (same pool, same seed)."""
+    autoresets and rewards as the same four in one process (same pool, same seed), whether
+    each shard solves its own sub-envs or the parent solves all of them in one batch."""
     kwargs = dict(max_episode_steps=12, tissue_pool=pool)
     one = TissueRetractionVectorEnv(4, **kwargs)
-    sharded = gym.make_vec("TissueRetraction-v0", num_envs=4, shards=2, **kwargs)
+    sharded = gym.make_vec(
+        "TissueRetraction-v0", num_envs=4, shards=2, central_solve=central, **kwargs
+    )
     assert isinstance(sharded, ShardedRetractionVectorEnv) and sharded.sizes == [2, 2]
     try:
         (oa, ia), (ob, ib) = one.reset(seed=3), sharded.reset(seed=3)
@@ -87,8 +91,55 @@ def test_sharded_env_runs_the_episodes_of_the_unsharded_env(pool):
         assert grasped >= 8 and ended >= 2
         stats = sharded.stats()
         assert len(stats) == 2 and all(s["solve_seconds"] > 0 for s in stats)
+        if central:  # the parent solved; it keeps only the meshes its slots hold now or
+            # its solver was built with (4 + 4), one object per distinct mesh
+            assert sharded.slots.builds >= 1 and sharded.slots.solve_seconds > 0
+            assert all(s["solver_builds"] == 0 for s in stats)
+            assert 1 <= len(sharded._meshes) <= 8
+            assert len(sharded._meshes) == len(sharded.slots.meshes_in_use())
     finally:
         sharded.close()
+
+
+def test_central_solve_builds_once_when_the_tissues_stay(pool):
+    """With resample_tissue=False every sub-env keeps its flap across episodes, so the
+    parent's batched solver is built once however many episodes end."""
+    venv = ShardedRetractionVectorEnv(
+        4, 2, central_solve=True, resample_tissue=False, max_episode_steps=10, tissue_pool=pool
+    )
+    try:
+        obs, infos = venv.reset(seed=1)
+        policy = ScriptedVectorPolicy(4, ScriptedConfig(source="oracle"))
+        policy.reset(obs, infos)
+        ended = grasped = 0
+        for _ in range(24):
+            obs, _, term, trunc, infos = venv.step(policy.act(obs))
+            policy.observe(obs, term, trunc, infos)
+            ended += int((term | trunc).sum())
+            grasped += int(infos["is_grasping"].sum())
+        assert ended >= 8 and grasped >= 4
+        assert venv.slots.builds == 1
+        assert sum(s["resets"] for s in venv.stats()) == 4 + ended
+    finally:
+        venv.close()
+
+
+def test_central_solve_with_a_dead_shard_breaks_and_closes_the_waiting_one(pool):
+    """A shard that dies mid-step breaks the env; the other, waiting for the parent's solve,
+    still ends when the env closes."""
+    venv = ShardedRetractionVectorEnv(2, 2, central_solve=True, num_points=8, tissue_pool=pool)
+    try:
+        venv.reset(seed=0)
+        venv._procs[1].kill()
+        venv._procs[1].join()
+        with pytest.raises(RuntimeError, match="shard 1"):
+            venv.step(np.zeros((2, 4), dtype=np.float32))
+        with pytest.raises(RuntimeError, match="failed earlier"):
+            venv.step(np.zeros((2, 4), dtype=np.float32))
+    finally:
+        venv.close()
+    venv._procs[0].join(timeout=5)
+    assert not venv._procs[0].is_alive() and venv._procs[0].exitcode == 0
 
 
 def test_sharded_reset_by_mask_and_sb3_adapter(pool):
@@ -170,7 +221,7 @@ def test_a_failed_exchange_marks_the_env_broken_and_close_still_ends_it(pool, mo
     venv.reset(seed=0)
     real = venv._receive
 
-    def interrupted(shards):
+    def interrupted(shards, solves=None):
         raise KeyboardInterrupt  # e.g. Ctrl-C while the answers are on their way
 
     monkeypatch.setattr(venv, "_receive", interrupted)

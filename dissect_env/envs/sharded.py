@@ -22,6 +22,7 @@ workers: ``envs`` is not available here; `stats()` returns each shard's timing c
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import inspect
 import multiprocessing
 import os
@@ -35,6 +36,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from dissect_env.envs.retraction import make_config
+from dissect_env.envs.slot_solver import SlotSolver, SlotTissue
 from dissect_env.envs.tissue_pool import TissuePool
 from dissect_env.envs.vector import (
     TissueRetractionVectorEnv,
@@ -64,6 +66,7 @@ def make_vector_env(num_envs: int = 1, shards: int = 1, **kwargs) -> VectorEnv:
     if isinstance(shards, bool) or not isinstance(shards, int | np.integer) or shards < 1:
         raise ValueError(f"shards: expected an int >= 1, got {shards!r}")
     if shards == 1:
+        kwargs.pop("central_solve", None)  # one process solves all its sub-envs anyway
         return TissueRetractionVectorEnv(num_envs, **kwargs)
     return ShardedRetractionVectorEnv(num_envs, shards, **kwargs)
 
@@ -74,7 +77,55 @@ def shard_sizes(num_envs: int, shards: int) -> list[int]:
     return [base + (k < extra) for k in range(shards)]
 
 
-def _worker(conn, num_envs: int, kwargs: dict) -> None:
+class _Closing(Exception):
+    """The parent closed the env while this shard waited for its solves."""
+
+
+def mesh_key(mesh) -> str:
+    """A digest of a mesh's nodes and tets: the parent keeps one object per distinct mesh, so
+    the same flap sent by several shards (a shared tissue pool) is prepared once."""
+    h = hashlib.blake2b(digest_size=16)
+    h.update(np.ascontiguousarray(mesh.nodes).tobytes())
+    h.update(np.ascontiguousarray(mesh.tets).tobytes())
+    return h.hexdigest()
+
+
+class _RemoteSlots(SlotSolver):
+    """A shard's `SlotSolver` whose solves happen in the parent (``central_solve=True``): each
+    step it sends the problems of its grasping sub-envs and the tissues that changed since its
+    last message, and waits for the results. `solve_seconds` counts that wait."""
+
+    def __init__(self, conn, num_slots: int):
+        super().__init__(num_slots, "cpu", None)
+        self.conn = conn
+        self._changed: dict[int, SlotTissue] = {}
+
+    def set_tissue(self, i: int, tissue: SlotTissue) -> None:
+        super().set_tissue(i, tissue)
+        self._changed[i] = tissue
+
+    def solve(self, problems: list) -> list:
+        asked = [(i, p) for i, p in enumerate(problems) if p is not None]
+        if not asked and not self._changed:
+            return [None] * self.num_slots
+        tissues = {
+            i: (mesh_key(t.mesh), t.mesh, t.material, t.rest_bcs, t.rest_u)
+            for i, t in self._changed.items()
+        }
+        start = time.perf_counter()
+        self.conn.send(("solve", (tissues, asked)))
+        self._changed = {}
+        cmd, results = self.conn.recv()
+        self.solve_seconds += time.perf_counter() - start
+        if cmd != "results":
+            raise _Closing(cmd)
+        out: list = [None] * self.num_slots
+        for (i, _), r in zip(asked, results, strict=True):
+            out[i] = r
+        return out
+
+
+def _worker(conn, num_envs: int, kwargs: dict, central: bool) -> None:
     """A shard: builds its vector env, then answers commands until "close"."""
     # Ctrl-C reaches the whole process group: the parent decides what happens to the workers.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -85,6 +136,8 @@ def _worker(conn, num_envs: int, kwargs: dict) -> None:
         from dissect_env.envs.vector import TissueRetractionVectorEnv
 
         venv = TissueRetractionVectorEnv(num_envs, **kwargs)
+        if central:
+            venv._slots = _RemoteSlots(conn, num_envs)
         conn.send(("ok", (venv.single_observation_space, venv.single_action_space, venv.metadata)))
     except BaseException:
         conn.send(("error", traceback.format_exc()))
@@ -105,12 +158,14 @@ def _worker(conn, num_envs: int, kwargs: dict) -> None:
             elif cmd == "render":
                 out = venv.render()
             elif cmd == "close":
-                venv.close()
-                conn.send(("closed", None))
-                break
+                raise _Closing(cmd)
             else:
                 raise ValueError(f"unknown command {cmd!r}")
             conn.send(("ok", out))
+        except _Closing:
+            venv.close()
+            conn.send(("closed", None))
+            break
         except BaseException:
             conn.send(("error", traceback.format_exc()))
     conn.close()
@@ -142,11 +197,18 @@ class ShardedRetractionVectorEnv(VectorEnv):
             for 1).
         tissue_pool: as for `TissueRetractionVectorEnv` (an int K is meshed here, once, with
             ``tissue_pool_seed`` and ``tissue_pool_workers``, and shared by all shards).
+        central_solve: solve the FEM of all shards' sub-envs here, in one batched solve per
+            step on the config's device (`SlotSolver`; its counters in `slots`), while the
+            shards run everything else on the CPU (IK, ray casting, rewards): one process, one
+            GPU context, and a batch as large as the whole env. Default False: every shard
+            solves its own sub-envs on the device.
         **kwargs: everything else `TissueRetractionVectorEnv` takes (config, autoreset_mode,
             device, ...), the same for every shard.
     """
 
-    def __init__(self, num_envs: int, shards: int, tissue_pool=None, **kwargs):
+    def __init__(
+        self, num_envs: int, shards: int, tissue_pool=None, central_solve: bool = False, **kwargs
+    ):
         if not (isinstance(num_envs, int | np.integer) and num_envs >= 1):
             raise ValueError(f"num_envs: expected an int >= 1, got {num_envs!r}")
         if (
@@ -172,6 +234,13 @@ class ShardedRetractionVectorEnv(VectorEnv):
             tissue_pool = TissuePool(int(tissue_pool), seed, config.tissue_config, workers)
         if tissue_pool is not None:
             kwargs["tissue_pool"] = tissue_pool
+        self.slots: SlotSolver | None = None
+        if central_solve:
+            # The shards sense on the CPU; the FEM of all of them runs here on config.device.
+            kwargs = {k: v for k, v in kwargs.items() if k in own}
+            kwargs["config"] = config.replace(device="cpu")
+            self.slots = SlotSolver(num_envs, config.device, config.solver)
+            self._meshes: dict[str, Any] = {}
         self.num_envs = num_envs
         self.sizes = shard_sizes(num_envs, shards)
         self._bounds = np.concatenate([[0], np.cumsum(self.sizes)]).astype(int)
@@ -180,7 +249,9 @@ class ShardedRetractionVectorEnv(VectorEnv):
         with _single_threaded_children():
             for size in self.sizes:
                 parent, child = ctx.Pipe()
-                proc = ctx.Process(target=_worker, args=(child, size, kwargs), daemon=True)
+                proc = ctx.Process(
+                    target=_worker, args=(child, size, kwargs, central_solve), daemon=True
+                )
                 proc.start()
                 child.close()
                 self._conns.append(parent)
@@ -215,24 +286,64 @@ class ShardedRetractionVectorEnv(VectorEnv):
             raise RuntimeError("the env is closed")
         try:
             for k, command in commands.items():
-                try:
-                    self._conns[k].send(command)
-                except OSError as exc:  # a worker that died (killed, out of memory)
-                    ended = f"{self._name(k)}: the worker process ended ({exc})"
-                    raise RuntimeError(ended) from exc
-            return dict(zip(commands, self._receive(list(commands)), strict=True))
+                self._send(k, command)
+            keys = list(commands)
+            solves: dict | None = {} if self.slots is not None else None
+            answers = dict(zip(keys, self._receive(keys, solves), strict=True))
+            if solves:
+                results = self._central_solve(solves)
+                for k in solves:
+                    self._send(k, ("results", results[k]))
+                answers.update(zip(solves, self._receive(list(solves)), strict=True))
+            return answers
         except BaseException as exc:
             self._broken = f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
             raise
 
-    def _receive(self, shards) -> list:
-        """The answers of `shards`, raising the first worker error (all are read first)."""
+    def _send(self, k: int, message: tuple) -> None:
+        try:
+            self._conns[k].send(message)
+        except OSError as exc:  # a worker that died (killed, out of memory)
+            raise RuntimeError(f"{self._name(k)}: the worker process ended ({exc})") from exc
+
+    def _central_solve(self, solves: dict[int, tuple]) -> dict[int, list]:
+        """The batched solve of the shards' requests ({shard: (changed tissues, [(sub-env,
+        problem)])}, sub-envs numbered within the shard): their results, per shard."""
+        problems: list = [None] * self.num_envs
+        for k, (tissues, asked) in solves.items():
+            base = int(self._bounds[k])
+            for i, (key, mesh, material, rest_bcs, rest_u) in tissues.items():
+                mesh = self._meshes.setdefault(key, mesh)
+                self.slots.set_tissue(base + i, SlotTissue(mesh, material, rest_bcs, rest_u))
+            for i, problem in asked:
+                problems[base + i] = problem
+        solved = self.slots.solve(problems)
+        used = self.slots.meshes_in_use()
+        self._meshes = {key: m for key, m in self._meshes.items() if id(m) in used}
+        return {
+            k: [solved[int(self._bounds[k]) + i] for i, _ in asked]
+            for k, (_, asked) in solves.items()
+        }
+
+    def _recv(self, k: int) -> tuple[str, Any]:
+        try:
+            return self._conns[k].recv()
+        except EOFError:
+            return "error", "the worker process ended"
+
+    def _receive(self, shards, solves: dict | None = None) -> list:
+        """The answers of `shards`, raising the first worker error (all are read first).
+
+        With central solving, a shard may first ask for its solves ("solve"): its request
+        goes to `solves` and the batched solve of all of them is answered before its answer
+        is read."""
         answers, error = [], None
         for k in shards:
-            try:
-                status, value = self._conns[k].recv()
-            except EOFError:
-                status, value = "error", "the worker process ended"
+            status, value = self._recv(k)
+            if status == "solve" and solves is not None:
+                solves[k] = value
+                answers.append(None)
+                continue
             if status != "ok" and error is None:
                 error = f"{self._name(k)}: {value}"
             answers.append(value)

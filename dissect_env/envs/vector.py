@@ -28,10 +28,8 @@ resets, not the batched solves, would set the pace. Two options make them cheap:
 - ``resample_tissue=False``: every sub-env keeps its first mesh and material for all its
   episodes (new attachments and tool start each episode).
 
-The batched solver covers one tissue per sub-env and is rebuilt (a few ms per tissue) only
-when a sub-env that asks for a solve holds a tissue it does not know: a sub-env reset onto a
-new tissue holds nothing until its tool grasps, so the rebuilds of all the sub-envs reset
-meanwhile happen at once, instead of one in every step in which some sub-env was reset.
+The batched solves go through a `dissect_env.envs.slot_solver.SlotSolver` (one slot per
+sub-env), rebuilt only when a sub-env that must solve holds a tissue it was not built with.
 `reset_seconds`, `resets`, `build_seconds`, `solver_builds` and `solve_seconds` count where the
 time goes.
 """
@@ -48,9 +46,9 @@ from gymnasium.vector.utils import batch_space, concatenate, create_empty_array
 from dissect_env.envs.base import _TOOL, tool_points_batch
 from dissect_env.envs.geometry import closest_points_on_triangles
 from dissect_env.envs.retraction import TissueRetractionConfig, TissueRetractionEnv
+from dissect_env.envs.slot_solver import SlotSolver, SlotTissue
 from dissect_env.envs.tissue_pool import PooledRetractionEnv, TissuePool, check_pool
 from dissect_env.sensing.scene import BatchVisibility
-from dissect_env.sim import BatchSolver
 
 # Reset-info entries whose shape differs between tissues: kept as object arrays.
 _PER_TISSUE = ("mesh", "attached", "dissection_line", "source")
@@ -140,11 +138,8 @@ class TissueRetractionVectorEnv(VectorEnv):
         self._obs = create_empty_array(self.single_observation_space, num_envs)
         self._autoreset = np.zeros(num_envs, dtype=bool)
         self._ready = np.zeros(num_envs, dtype=bool)
-        self._solver: BatchSolver | None = None
-        self._slot_rest: list = []
-        self.solve_seconds = 0.0
-        self.build_seconds = 0.0
-        self.solver_builds = 0
+        # Where the batched solves happen: here, or in the parent of a sharded env's shards.
+        self._slots: SlotSolver | Any = SlotSolver(num_envs, self.config.device, self.config.solver)
         self.reset_seconds = 0.0
         self.resets = 0
         self.sense_seconds = 0.0
@@ -172,28 +167,24 @@ class TissueRetractionVectorEnv(VectorEnv):
         self._ready[i] = True
         return obs, info
 
-    def _knows(self, i: int) -> bool:
-        """Whether the batched solver holds sub-env `i`'s current tissue and material."""
-        s, e = self._solver, self.envs[i]
-        return s is not None and s.meshes[i] is e.mesh and s.materials[i] is e.material
+    def _update_slots(self) -> None:
+        """Give the slot solver the tissue of every sub-env that changed tissue."""
+        for i, e in enumerate(self.envs):
+            if not self._slots.holds(i, e.mesh, e.material):
+                self._slots.set_tissue(i, SlotTissue(e.mesh, e.material, e._rest_bcs(), e._u_rest))
 
-    def _batch_solver(self, solving: list[int]) -> BatchSolver:
-        """The batched solver, rebuilt for all current tissues if one of `solving` is new."""
-        if self._solver is None or not all(self._knows(i) for i in solving):
-            start = time.perf_counter()
-            self._solver = BatchSolver(
-                [e.mesh for e in self.envs],
-                [e.material for e in self.envs],
-                device=self.config.device,
-                options=self.config.solver,
-            )
-            self._solver.engine  # noqa: B018 (build the device arrays now, to time them)
-            # A slot whose sub-env moves on to a new tissue gets its old rest problem until
-            # the next rebuild (its result is not used).
-            self._slot_rest = [(e._rest_bcs(), e._u_rest) for e in self.envs]
-            self.build_seconds += time.perf_counter() - start
-            self.solver_builds += 1
-        return self._solver
+    # The slot solver's counters, under the names the benchmarks read (and zero).
+    solve_seconds = property(
+        lambda self: self._slots.solve_seconds,
+        lambda self, v: setattr(self._slots, "solve_seconds", v),
+    )
+    build_seconds = property(
+        lambda self: self._slots.build_seconds,
+        lambda self, v: setattr(self._slots, "build_seconds", v),
+    )
+    solver_builds = property(
+        lambda self: self._slots.builds, lambda self, v: setattr(self._slots, "builds", v)
+    )
 
     # ------------------------------------------------------------------ gym API
     def reset(self, *, seed: int | list[int | None] | None = None, options: dict | None = None):
@@ -326,34 +317,13 @@ class TissueRetractionVectorEnv(VectorEnv):
             e._visibility = v
 
     def _solve_all(self, idx: np.ndarray, pending: list) -> list:
-        """One batched solve for all sub-envs (trivial problems for those without a grasp)."""
-        if not any(p.request is not None for p in pending):
-            return [None] * len(pending)
-        by_env = {int(i): p for i, p in zip(idx, pending, strict=True)}
-        solving = [i for i, p in by_env.items() if p.request is not None]
-        try:
-            solver = self._batch_solver(solving)
-        except (RuntimeError, ArithmeticError, np.linalg.LinAlgError):
-            return [None] * len(pending)
-        bcs, x0 = [], []
-        for i, env in enumerate(self.envs):
-            p = by_env.get(i)
-            if p is not None and p.request is not None:
-                bcs.append(p.request[0])
-                x0.append(p.request[1])
-            elif self._knows(i):
-                bcs.append(env._rest_bcs())
-                x0.append(env.u)
-            else:
-                bcs.append(self._slot_rest[i][0])
-                x0.append(self._slot_rest[i][1])
-        start = time.perf_counter()
-        try:
-            solved = solver.solve(bcs, x0)
-        except (RuntimeError, ArithmeticError, np.linalg.LinAlgError):
-            solved = [None] * self.num_envs
-        self.solve_seconds += time.perf_counter() - start
-        return [solved[int(i)] if p.request is not None else None for i, p in by_env.items()]
+        """One batched solve for the sub-envs that hold a grasp (`SlotSolver`)."""
+        problems: list = [None] * self.num_envs
+        for i, p in zip(idx, pending, strict=True):
+            problems[int(i)] = p.request
+        self._update_slots()
+        solved = self._slots.solve(problems)
+        return [solved[int(i)] for i in idx]
 
     def render(self):
         if self.render_mode != "rgb_array":

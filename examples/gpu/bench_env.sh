@@ -8,6 +8,9 @@
 #            Newton cap, a fixed CG tolerance, CG products over every tissue)
 #   noforce  ONE_ENVS in one process with a fixed CG tolerance (cg_forcing=False)
 #   big      BIG_ENVS (1024) sub-envs in one process
+#   central  NUM_ENVS sub-envs in SHARDS CPU worker processes, their FEM solved in one batch by
+#            the parent on the GPU (--central), every sub-env keeping its flap (--keep-tissues)
+#   central_resample  the same, a new flap at every reset (the parent's solver rebuilds)
 source "$(dirname "$0")/common.sh"
 T0=$(date +%s)
 # bench SECONDS OUTFILE ARGS...: bench_env.py on CUDA within SECONDS, if the call still has time.
@@ -19,6 +22,10 @@ bench() {
 POOL_ARGS="--tissue-pool ${POOL:-256} --pool-workers ${POOL_WORKERS:-15}"
 log "compile the CUDA kernels"
 bench 120 /dev/null --num-envs 4 --steps 15 --tissue-pool 4 | head -3
+case " ${RUNS:-sharded one} " in *" central"*)
+  log "compile the CPU kernels the central runs' shards use"
+  timeout 150 python3 examples/bench_env.py --device cpu --steps 3 2>&1 | grep -v "^Module" | tail -2 ;;
+esac
 for run in ${RUNS:-sharded one}; do
   case $run in
     sharded) log "vector env on CUDA, ${SHARDS:-14} shards"
@@ -31,7 +38,11 @@ for run in ${RUNS:-sharded one}; do
       bench 150 "$OUT/bench_env_cuda_noforce.txt" --num-envs ${ONE_ENVS:-256} --steps ${STEPS_ONE:-10} $POOL_ARGS --solver-option cg_forcing=False ;;
     big) log "vector env on CUDA, one process, ${BIG_ENVS:-1024} sub-envs"
       bench 240 "$OUT/bench_env_cuda_big.txt" --num-envs ${BIG_ENVS:-1024} --steps ${STEPS_BIG:-10} $POOL_ARGS ;;
-    *) echo "RUNS: unknown run '$run' (expected sharded, one, before, noforce, big)" ;;
+    central) log "vector env, ${SHARDS:-14} CPU shards, the FEM of all in one batch on CUDA, flaps kept"
+      bench 240 "$OUT/bench_env_central_cuda.txt" --num-envs ${NUM_ENVS:-1024} --shards ${SHARDS:-14} --central --keep-tissues --steps ${STEPS:-30} $POOL_ARGS ;;
+    central_resample) log "vector env, ${SHARDS:-14} CPU shards, the FEM of all in one batch on CUDA, new flaps"
+      bench 240 "$OUT/bench_env_central_resample_cuda.txt" --num-envs ${NUM_ENVS:-1024} --shards ${SHARDS:-14} --central --steps ${STEPS:-30} $POOL_ARGS ;;
+    *) echo "RUNS: unknown run '$run' (expected sharded, one, before, noforce, big, central, central_resample)" ;;
   esac
 done
 log done
