@@ -17,6 +17,22 @@ once here and sent to every shard (so all shards draw from the same K flaps). Ob
 rewards and infos are those of the shards, concatenated in sub-env order (infos keep
 Gymnasium's ``_key`` masks; "final_obs" and "final_info" too). The sub-env objects live in the
 workers: ``envs`` is not available here; `stats()` returns each shard's timing counters.
+
+Every shard with its own batched FEM on one GPU means one CUDA context per process, and
+without MPS a GPU runs the kernels of several processes one after the other: 14 shards then
+step no faster than one process. ``central_solve=True`` keeps the GPU in this process: the
+shards run IK, ray casting and rewards on the CPU and send the problems of their grasped
+tissues here (with each tissue once, when it changes), where one `SlotSolver` solves the
+sub-envs of all shards in one batch on the config's device:
+
+    envs = gym.make_vec("TissueRetraction-v0", num_envs=1024, shards=14, central_solve=True,
+                        device="cuda", tissue_pool=256, resample_tissue=False)
+
+With ``resample_tissue=False`` each sub-env keeps its flap (new attachments, tool start and
+episode each reset) and the batched solver is built once; with new flaps at reset it is
+rebuilt, for all sub-envs at once, whenever a grasping sub-env holds a flap it does not know.
+On CPU the episodes are those of the unsharded env (tested); on CUDA the ray casting runs on
+the shards' CPUs instead of the GPU.
 """
 
 from __future__ import annotations
