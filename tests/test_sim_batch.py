@@ -110,3 +110,30 @@ def test_cg_skipping_idle_tissues_gives_the_same_solutions(device):
         scale = np.abs(ref.displacement).max()
         assert np.abs(a.displacement - b.displacement).max() <= 1e-4 * scale
         assert np.abs(a.displacement - ref.displacement).max() <= 1e-3 * scale
+
+
+def test_concatenated_topology_holds_each_part_shifted_by_its_offsets():
+    """`assembly.concatenate` (vectorised) keeps each part's index arrays, shifted by the
+    nodes, tets, blocks or entries before it, and its float arrays unchanged."""
+    from dissect_env.sim.assembly import concatenate, mesh_topology
+
+    a = mesh_topology(box_mesh((0.12, 0.08, 0.01), (6, 4, 2)))
+    b = mesh_topology(box_mesh((0.10, 0.06, 0.02), (5, 3, 3)))
+    parts = [a, b, a]
+    cat = concatenate(parts)
+    n, t, k = cat.node_offsets, cat.tet_offsets, cat.block_offsets
+    assert n[-1] == cat.num_nodes == 2 * a.num_nodes + b.num_nodes
+    for i, p in enumerate(parts):
+        nodes, tets, blocks = slice(n[i], n[i + 1]), slice(t[i], t[i + 1]), slice(k[i], k[i + 1])
+        np.testing.assert_array_equal(cat.nodes[nodes], p.nodes)
+        np.testing.assert_array_equal(cat.dm_inv[tets], p.dm_inv)
+        np.testing.assert_array_equal(cat.tets[tets], p.tets + n[i])
+        np.testing.assert_array_equal(cat.cols[blocks], p.cols + n[i])
+        np.testing.assert_array_equal(cat.block_row[blocks], p.block_row + n[i])
+        np.testing.assert_array_equal(cat.diag_index[nodes], p.diag_index + k[i])
+        np.testing.assert_array_equal(cat.row_ptr[n[i] : n[i + 1] + 1], p.row_ptr + k[i])
+        np.testing.assert_array_equal(cat.blk_ptr[k[i] : k[i + 1] + 1], p.blk_ptr + 16 * t[i])
+        np.testing.assert_array_equal(cat.blk_src[16 * t[i] : 16 * t[i + 1]], p.blk_src + 16 * t[i])
+        np.testing.assert_array_equal(cat.node_ptr[n[i] : n[i + 1] + 1], p.node_ptr + 4 * t[i])
+        np.testing.assert_array_equal(cat.node_src[4 * t[i] : 4 * t[i + 1]], p.node_src + 4 * t[i])
+    assert all(getattr(cat, f).dtype == np.int32 for f in ("tets", "cols", "blk_src", "row_ptr"))

@@ -132,13 +132,18 @@ def concatenate(parts: list[Topology]) -> Topology:
     src_n = _ptr(np.array([p.node_src.size for p in parts]))
 
     def cat(name, shift=None, drop_first=False):
-        out = []
-        for i, p in enumerate(parts):
-            a = getattr(p, name).astype(np.int64)
-            if drop_first and i > 0:
-                a = a[1:]
-            out.append(a + (0 if shift is None else shift[i]))
-        return np.concatenate(out).astype(np.int32)
+        # One concatenation and one add of each part's shift, repeated over its rows (a loop
+        # of per-part conversions costs most of a rebuild of hundreds of tissues).
+        arrays = [getattr(p, name) for p in parts]
+        if drop_first:
+            arrays = arrays[:1] + [a[1:] for a in arrays[1:]]
+        out = np.concatenate(arrays).astype(np.int32, copy=False)
+        if shift is not None:
+            if shift[-1] >= 2**31:  # a part's entries stay below its own extent
+                raise ValueError(f"{name}: the batch is too large for int32 indices")
+            rows = np.repeat(shift[: len(parts)].astype(np.int32), [a.shape[0] for a in arrays])
+            out += rows.reshape((-1,) + (1,) * (out.ndim - 1))
+        return out
 
     return Topology(
         num_nodes=int(n_off[-1]),

@@ -390,7 +390,9 @@ class Engine:
         """
         d, T, N = self.device, self.T, self.N
         offsets = self.topo.node_offsets
-        rest = np.asarray(self.topo.nodes, dtype=np.float64)
+        # Without obstacles every array below stays zero (or one): skip the node-wide work.
+        some = any(ob is not None for ob in obstacles)
+        rest = np.asarray(self.topo.nodes, dtype=np.float64) if some else None
         k_node = np.zeros(N)
         plane_on = np.zeros(T, np.int32)
         plane_n = np.zeros((T, 3), np.float32)
@@ -428,16 +430,17 @@ class Engine:
                 rest_frac[sl] = frac
                 rest_on[sl] = on
                 rest_gap[sl, 1] = np.where(on, x[:, 2] - h, x[:, 2])
-        tol = np.zeros(N)
-        for i, ob in enumerate(obstacles):
-            if ob is not None:
-                tol[offsets[i] : offsets[i + 1]] = ob.tolerance
-        measured = rest_gap.copy()
-        measured[:, 1] = np.where(rest_on != 0, measured[:, 1], 0.0)  # off the grid: no gap
-        rest_offset = np.where(np.abs(measured) <= tol[:, None], measured, 0.0)
-        rest_gap -= rest_offset
-        # float32 fractions just below 1 would round to 1: keep them in their cell.
-        rest_frac = np.minimum(rest_frac, np.nextafter(np.float32(1), np.float32(0)))
+        if some:
+            tol = np.zeros(N)
+            for i, ob in enumerate(obstacles):
+                if ob is not None:
+                    tol[offsets[i] : offsets[i + 1]] = ob.tolerance
+            measured = rest_gap.copy()
+            measured[:, 1] = np.where(rest_on != 0, measured[:, 1], 0.0)  # off the grid: no gap
+            rest_offset = np.where(np.abs(measured) <= tol[:, None], measured, 0.0)
+            rest_gap -= rest_offset
+            # float32 fractions just below 1 would round to 1: keep them in their cell.
+            rest_frac = np.minimum(rest_frac, np.nextafter(np.float32(1), np.float32(0)))
         self.tissue_contact = np.array([ob is not None for ob in obstacles], dtype=bool)
         self.contact_on = bool(self.tissue_contact.any())
         self.obstacles = list(obstacles)
