@@ -55,6 +55,34 @@ def test_batch_equals_sequential():
         assert got.newton_iterations == alone.newton_iterations
 
 
+@pytest.mark.parametrize("linear_solver", ["direct", "cg"])
+def test_tissues_left_out_of_a_batch_solve_get_none_and_change_nothing(linear_solver):
+    """A None in `bcs` leaves that tissue out: the others get the results of the full batch
+    (bit for bit with the direct solver; the batched CG's stopping test, every 10
+    iterations over the batch, makes them differ within its tolerance), and a batch of None
+    solves nothing."""
+    cases = _cases()
+    meshes, mats, bcs = ([c[k] for c in cases] for k in range(3))
+    solver = BatchSolver(meshes, mats, linear_solver=linear_solver)
+    full = solver.solve(bcs)
+
+    def same(a, b):
+        if linear_solver == "direct":
+            np.testing.assert_array_equal(a.displacement, b.displacement)
+            assert a.newton_iterations == b.newton_iterations
+        else:
+            scale = np.abs(b.displacement).max()
+            assert np.abs(a.displacement - b.displacement).max() <= 1e-3 * scale
+
+    part = solver.solve([bcs[0], None, bcs[2]])
+    assert part[1] is None and all(r.converged for r in full + part[::2])
+    for i in (0, 2):
+        same(part[i], full[i])
+    assert solver.solve([None, None, None]) == [None, None, None]
+    again = solver.solve([None, bcs[1], None])  # the idle ones kept nothing stale
+    same(again[1], full[1])
+
+
 def test_batch_warm_start_and_repeated_mesh():
     slab = box_mesh((0.12, 0.08, 0.01), (10, 6, 2))
     x = slab.nodes

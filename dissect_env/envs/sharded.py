@@ -124,10 +124,7 @@ class _RemoteSlots(SlotSolver):
         asked = [(i, p) for i, p in enumerate(problems) if p is not None]
         if not asked and not self._changed:
             return [None] * self.num_slots
-        tissues = {
-            i: (mesh_key(t.mesh), t.mesh, t.material, t.rest_bcs, t.rest_u)
-            for i, t in self._changed.items()
-        }
+        tissues = {i: (mesh_key(t.mesh), t.mesh, t.material) for i, t in self._changed.items()}
         start = time.perf_counter()
         self.conn.send(("solve", (tissues, asked)))
         self._changed = {}
@@ -328,9 +325,9 @@ class ShardedRetractionVectorEnv(VectorEnv):
         problems: list = [None] * self.num_envs
         for k, (tissues, asked) in solves.items():
             base = int(self._bounds[k])
-            for i, (key, mesh, material, rest_bcs, rest_u) in tissues.items():
+            for i, (key, mesh, material) in tissues.items():
                 mesh = self._meshes.setdefault(key, mesh)
-                self.slots.set_tissue(base + i, SlotTissue(mesh, material, rest_bcs, rest_u))
+                self.slots.set_tissue(base + i, SlotTissue(mesh, material))
             for i, problem in asked:
                 problems[base + i] = problem
         solved = self.slots.solve(problems)

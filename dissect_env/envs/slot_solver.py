@@ -1,8 +1,8 @@
 """One batched FEM solve per step over the tissues of many sub-envs, one slot each.
 
 `SlotSolver` keeps a `BatchSolver` over the current tissue of every slot (sub-env) and solves
-the step's problems together: slots with a problem get it, the others their tissue's rest
-problem (already solved, so it costs no Newton iteration; its result is dropped). The batched
+the step's problems together; the slots without a problem are left out of the solve (no work
+for them, see `BatchSolver.solve`). The batched
 solver is rebuilt (a few ms per tissue) only when a slot that must solve holds a tissue it was
 not built with: a sub-env reset onto a new tissue needs no solve until its tool grasps, so the
 rebuilds of all the sub-envs reset meanwhile happen at once. With ``resample_tissue=False``
@@ -28,13 +28,10 @@ SOLVE_ERRORS = (RuntimeError, ArithmeticError, np.linalg.LinAlgError)
 
 @dataclass(frozen=True, eq=False)
 class SlotTissue:
-    """A slot's tissue: its mesh, its material and its rest problem (the boundary conditions
-    and displacement of the tissue when nothing is grasped)."""
+    """A slot's tissue: its mesh and material."""
 
     mesh: TetMesh
     material: Material
-    rest_bcs: BoundaryConditions
-    rest_u: np.ndarray
 
 
 class SlotSolver:
@@ -111,11 +108,8 @@ class SlotSolver:
                 solver = self._rebuild()
         except SOLVE_ERRORS:
             return [None] * self.num_slots
-        # A slot whose sub-env moved on to a new tissue gets the rest problem of the tissue the
-        # solver holds until the next rebuild (its result is dropped).
-        pairs = list(zip(problems, self._built, strict=True))
-        bcs = [p[0] if p is not None else t.rest_bcs for p, t in pairs]
-        x0 = [p[1] if p is not None else t.rest_u for p, t in pairs]
+        bcs = [None if p is None else p[0] for p in problems]
+        x0 = [None if p is None else p[1] for p in problems]
         start = time.perf_counter()
         try:
             solved = solver.solve(bcs, x0)

@@ -171,7 +171,7 @@ class TissueRetractionVectorEnv(VectorEnv):
         """Give the slot solver the tissue of every sub-env that changed tissue."""
         for i, e in enumerate(self.envs):
             if not self._slots.holds(i, e.mesh, e.material):
-                self._slots.set_tissue(i, SlotTissue(e.mesh, e.material, e._rest_bcs(), e._u_rest))
+                self._slots.set_tissue(i, SlotTissue(e.mesh, e.material))
 
     # The slot solver's counters, under the names the benchmarks read (and zero).
     solve_seconds = property(

@@ -78,24 +78,27 @@ class BatchSolver:
 
     def solve(
         self,
-        bcs: Sequence[BoundaryConditions],
+        bcs: Sequence[BoundaryConditions | None],
         x0: Sequence[np.ndarray | SolveResult | None] | None = None,
-    ) -> list[SolveResult]:
-        """One SolveResult per tissue, in order."""
+    ) -> list[SolveResult | None]:
+        """One SolveResult per tissue, in order; a tissue whose `bcs` entry is None is left
+        out of this solve (no work; its result is None)."""
         bcs = list(bcs)
         if len(bcs) != len(self.meshes):
             raise ValueError(f"bcs: expected {len(self.meshes)} BoundaryConditions, got {len(bcs)}")
         x0 = [None] * len(bcs) if x0 is None else list(x0)
         if len(x0) != len(bcs):
             raise ValueError(f"x0: expected None or {len(bcs)} entries, got {len(x0)}")
+        if all(b is None for b in bcs):
+            return [None] * len(bcs)
         results = self._solve_all(bcs, x0)
-        if all(b.obstacle is None for b in bcs):
+        if all(b is None or b.obstacle is None for b in bcs):
             return results
         return enforce_penetration(self._solve_all, bcs, results)
 
     def _solve_all(self, bcs, x0) -> list[SolveResult]:
         setups = [
-            tissue_setup(m, mat, b, x)
+            None if b is None else tissue_setup(m, mat, b, x)
             for m, mat, b, x in zip(self.meshes, self.materials, bcs, x0, strict=True)
         ]
         return self.engine.solve(setups)

@@ -67,8 +67,9 @@ class LinearSolver:
     #: True when a factorization can be reused for several right-hand sides (chord steps).
     reusable = False
 
-    def set_constraints(self, constrained: np.ndarray) -> None:
-        """Per-node constrained flags (N,) of the whole batch for the coming solves."""
+    def set_constraints(self, constrained: np.ndarray, tissues=None) -> None:
+        """Per-node constrained flags (N,) of the whole batch for the coming solves; only the
+        `tissues` listed (default all) will be solved, the others keep what they had."""
 
     def factorize(self, values: wp.array, mask: np.ndarray) -> np.ndarray:
         """Prepare the tissues in `mask`; returns (T,) bool, False where K is not SPD."""
@@ -221,10 +222,10 @@ class LevelCholeskySolver(LinearSolver):
         self.factors[tissue] = None
         self.superlu.release(tissue)
 
-    def set_constraints(self, constrained: np.ndarray) -> None:
+    def set_constraints(self, constrained: np.ndarray, tissues=None) -> None:
         self.constrained = constrained
         self.superlu.set_constraints(constrained)
-        for t in range(self.topo.num_tissues):
+        for t in range(self.topo.num_tissues) if tissues is None else tissues:
             n0, n1 = self.topo.node_offsets[t], self.topo.node_offsets[t + 1]
             cons = constrained[n0:n1]
             key = hash(cons.tobytes())

@@ -579,7 +579,9 @@ class Engine:
         self._launch(kernels.masked_copy, self.N, [src, self.node_tissue, self.active, dst])
 
     # ------------------------------------------------------------------ the solve
-    def solve(self, setups: list[TissueSetup]) -> list[SolveResult]:
+    def solve(self, setups: list[TissueSetup | None]) -> list[SolveResult | None]:
+        """One result per tissue; a None setup leaves its tissue idle (no work, result None),
+        so a batch whose tissues do not all need a solve pays only for those that do."""
         opt = self.options
         T = self.T
         off = self.topo.node_offsets
@@ -588,15 +590,17 @@ class Engine:
         fext = np.zeros((self.N, 3), dtype=np.float32)
         u0 = np.zeros((self.N, 3), dtype=np.float32)
         warm = np.zeros(T, dtype=bool)
-        for i, s in enumerate(setups):
-            sl = slice(off[i], off[i + 1])
+        idle = np.array([s is None for s in setups], dtype=bool)
+        posed = np.flatnonzero(~idle)
+        for i in posed:
+            s, sl = setups[i], slice(off[i], off[i + 1])
             cons[sl], tgt[sl], fext[sl] = s.constrained, s.target, s.f_ext
             if s.x0 is not None:
                 u0[sl], warm[i] = s.x0, True
         cmask = cons[:, None] != 0
         rest = self.topo.nodes
         held = np.ones(T, dtype=bool)
-        for i in range(T):
+        for i in posed:
             sl = slice(off[i], off[i + 1])
             c = cons[sl] != 0
             held[i] = pins_rigid_motions(rest[sl][c].astype(np.float64) + u0[sl][c])
@@ -604,15 +608,16 @@ class Engine:
                 moved = rigid_start(rest[sl], u0[sl], c, tgt[sl])
                 if moved is not None:
                     u0[sl] = moved
-        self.set_obstacles([s.obstacle for s in setups])
+        self.set_obstacles([None if s is None else s.obstacle for s in setups])
         self._set(self.constrained, cons)
-        self.linear.set_constraints(cons)
+        self.linear.set_constraints(cons, posed)
         self._set(self.u, u0)
         # Load path: constrained nodes from u0 to target; free-node loads from f_int(u0).
         self._set(self.t_base, np.where(cmask, u0, 0.0))
         self._set(self.t_delta, np.where(cmask, tgt - u0, 0.0))
         f0 = np.zeros_like(fext)
-        loaded = np.array([np.any(fext[off[i] : off[i + 1]] != 0) for i in range(T)])
+        loaded = np.zeros(T, dtype=bool)
+        loaded[posed] = [np.any(fext[off[i] : off[i + 1]] != 0) for i in posed]
         if (warm & loaded).any():
             self._set(self.f_ext, np.zeros_like(fext))
             self._evaluate(warm & loaded, np.ones(T), np.zeros(T))
@@ -622,7 +627,8 @@ class Engine:
 
         # Per-tissue state of the load stepping.
         jump = np.abs(np.where(cmask, tgt - u0, 0.0))
-        max_jump = np.array([jump[off[i] : off[i + 1]].max(initial=0.0) for i in range(T)])
+        max_jump = np.zeros(T)
+        max_jump[posed] = [jump[off[i] : off[i + 1]].max(initial=0.0) for i in posed]
         if opt.load_steps is None:
             n_steps = np.maximum(1, np.ceil(max_jump / opt.max_step_displacement))
         else:
@@ -639,8 +645,10 @@ class Engine:
         prev_r = np.full(T, np.inf)
         chord = np.zeros(T, dtype=bool)  # the last direction reused an older factorization
 
-        fnorm = np.array([np.abs(fext[off[i] : off[i + 1]]).max(initial=0.0) for i in range(T)])
-        trivial = (max_jump == 0) & (fnorm == 0) & ~warm
+        fnorm = np.zeros(T)
+        fnorm[posed] = [np.abs(fext[off[i] : off[i + 1]]).max(initial=0.0) for i in posed]
+        st.running &= ~idle
+        trivial = (max_jump == 0) & (fnorm == 0) & ~warm & ~idle
         st.running &= ~trivial
         converged |= trivial
         for i in np.flatnonzero(trivial):
@@ -919,8 +927,11 @@ class Engine:
             # tissue that stopped unconverged may predate its last step).
             self._evaluate(np.ones(T, dtype=bool), np.zeros(T, dtype=bool), np.zeros(T, dtype=bool))
             fc_all = self.contact_force.numpy()
-        outcomes = []
+        outcomes: list[SolveResult | None] = []
         for i in range(T):
+            if idle[i]:
+                outcomes.append(None)
+                continue
             disp = u_all[off[i] : off[i + 1]].copy()
             if not np.isfinite(disp).all():  # never expected: only finite states are accepted
                 disp = np.zeros_like(disp)

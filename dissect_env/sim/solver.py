@@ -94,11 +94,15 @@ def tissue_setup(
 
 def enforce_penetration(solve, bcs: list[BoundaryConditions], results: list[SolveResult]):
     """Re-solve (warm) the converged tissues that sink deeper than their obstacle's tolerance
-    with a stiffer penalty; `solve(bcs_list, x0_list)` solves all tissues. Counts accumulate."""
+    with a stiffer penalty; `solve(bcs_list, x0_list)` solves the tissues whose boundary
+    conditions are not None. Counts accumulate."""
     bcs, results = list(bcs), list(results)
     for _ in range(_STIFFEN_TRIES):
         deep = [
-            b.obstacle is not None and r.converged and r.penetration > b.obstacle.tolerance
+            b is not None
+            and b.obstacle is not None
+            and r.converged
+            and r.penetration > b.obstacle.tolerance
             for b, r in zip(bcs, results, strict=True)
         ]
         if not any(deep):
@@ -111,7 +115,7 @@ def enforce_penetration(solve, bcs: list[BoundaryConditions], results: list[Solv
             else b
             for b, d in zip(bcs, deep, strict=True)
         ]
-        again = solve(bcs, results)
+        again = solve([b if d else None for b, d in zip(bcs, deep, strict=True)], results)
         results = [
             dataclasses.replace(
                 a,
@@ -130,6 +134,9 @@ def enforce_penetration(solve, bcs: list[BoundaryConditions], results: list[Solv
         ]
     out = []
     for b, r in zip(bcs, results, strict=True):
+        if b is None:  # left out of the solve
+            out.append(r)
+            continue
         if b.obstacle is not None and r.converged and r.penetration > b.obstacle.tolerance:
             r = dataclasses.replace(
                 r,
