@@ -17,7 +17,7 @@ T0=$(date +%s)
 bench() {
   local limit=$1 out=$2; shift 2
   if [ $(( $(date +%s) - T0 )) -ge ${STEP_LIMIT:-400} ]; then echo "skipped (no time left): $*"; return; fi
-  timeout $limit python3 examples/bench_env.py --vector --device ${DEV} "$@" 2>&1 | grep -v "^Module" | tail -9 | tee "$out"
+  timeout $limit python3 examples/bench_env.py --vector --device ${DEV} "$@" 2>&1 | grep -v "^Module\|^Warp\|^   " | tail -10 | tee "$out"
 }
 POOL_ARGS="--tissue-pool ${POOL:-256} --pool-workers ${POOL_WORKERS:-15}"
 log "compile the CUDA kernels"
