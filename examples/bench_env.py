@@ -136,6 +136,9 @@ class _NewtonStats:
         self.converged: list[int] = []
         self.failed: list[int] = []
         self.step_max: list[int] = []
+        # With CG a tissue's count is the batch's CG iterations over its Newton iterations, so
+        # the largest per step is the batched solve's CG length (what a GPU step waits for).
+        self.linear_max: list[int] = []
 
     def add(self, infos: dict) -> None:
         its = np.asarray(infos.get("newton_iterations", []), dtype=np.int64)
@@ -147,6 +150,8 @@ class _NewtonStats:
         self.failed += its[solved & ~ok].tolist()
         if solved.any():
             self.step_max.append(int(its.max()))
+            lin = np.asarray(infos.get("linear_iterations", [0]), dtype=np.int64)
+            self.linear_max.append(int(lin.max()))
 
     def line(self) -> str:
         if not self.step_max:
@@ -157,7 +162,8 @@ class _NewtonStats:
             f"  Newton iterations: {len(self.converged)} converged solves (median {p50:.0f}, "
             f"99th percentile {p99:.1f}, max {conv.max()}), {len(self.failed)} failed "
             f"(median {np.median(self.failed) if self.failed else 0:.0f}); the largest per vector "
-            f"step: mean {np.mean(self.step_max):.1f}"
+            f"step: mean {np.mean(self.step_max):.1f}; linear iterations (CG: of the batch), "
+            f"the largest per vector step: mean {np.mean(self.linear_max):.0f}"
         )
 
 

@@ -504,6 +504,7 @@ class TissueRetractionEnv(TissueSceneEnv):
             "grasp_event": event,
             "solver_converged": True if converged is None else bool(converged),
             "newton_iterations": int(result.newton_iterations) if result is not None else 0,
+            "linear_iterations": int(result.linear_iterations) if result is not None else 0,
             "solver_residual": float(result.residual) if result is not None else 0.0,
             "reach_error": motion.reach_error if motion is not None else 0.0,
             "ik_success": motion.ik_success if motion is not None else True,

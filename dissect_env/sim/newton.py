@@ -125,15 +125,19 @@ class SolverOptions:
             "superlu" (CPU) or "cg" (Warp CG, any device).
         cg_rtol: relative tolerance of the CG solves (the loosest one with `cg_forcing`).
         cg_min_rtol: the strictest CG tolerance `cg_forcing` may ask for.
-        cg_forcing: choose each CG tolerance from the Newton residual (inexact Newton): about
-            the residual itself far from the solution, what the last step needs near it. On by
-            default: with a fixed 0.1 instead, Newton stalled on lifts against a contact (on
-            the circle phantom, 6 of 18 grasps stalled at their 10 mm lift, 200 iterations;
-            with forcing all 108 lift solves converged). The fixed 0.1 needed 5 % fewer CG
-            iterations on the benchmark lift, which has no contact.
-        cg_jump_factor: without `cg_forcing`, `cg_rtol` is multiplied by this in the first
-            iteration of a load step (0.01 took the benchmark lift from 20 to 13 Newton and
-            1100 to 1020 CG iterations).
+        cg_forcing: for tissues against an obstacle, choose each CG tolerance from the Newton
+            residual (inexact Newton): about the residual itself far from the solution, what
+            the last step needs near it. On by default: with the fixed tolerances instead,
+            Newton stalled on lifts against a contact (on the circle phantom, 6 of 18 grasps
+            stalled at their 10 mm lift, 200 iterations; with forcing all 108 lift solves
+            converged). Tissues without an obstacle keep the fixed tolerances, which on the
+            env's grasps (32 sub-envs, 16 steps, the scripted policy) took 615 CG iterations of
+            the batch per step and a largest Newton count per step of 5.8 on average, against
+            874 and 8.8 with forcing (`examples/results/solver-2026-12-19/
+            vector_cg_tolerances.txt`).
+        cg_jump_factor: with the fixed tolerances, `cg_rtol` is multiplied by this in the
+            first iteration of a load step (0.01 took the benchmark lift from 20 to 13 Newton
+            and 1100 to 1020 CG iterations).
         cg_max_iterations: iteration cap of a CG solve.
         cg_skip_idle: the CG's matrix products skip the tissues of a batch that take no
             Newton step in an iteration (converged, or waiting); see `linear.WarpCGSolver`.
@@ -1065,13 +1069,16 @@ class Engine:
         opt = self.options
         if self.linear.reusable:
             return opt.cg_rtol
-        if not opt.cg_forcing:
-            # The first iteration of a load step spreads the grasp's move over the tissue; a
-            # rough solve there costs more Newton iterations than the CG iterations it saves.
-            jumping = mask & (gap > 0)
-            return opt.cg_rtol * (opt.cg_jump_factor if jumping.any() else 1.0)
-        rel = np.where(gap > 0, 1.0, st.rel_res)
-        eta = np.maximum(0.5 * tol / np.maximum(rel, 1e-30), np.minimum(opt.cg_rtol, rel))
+        # The first iteration of a load step spreads the grasp's move over the tissue; a rough
+        # solve there costs more Newton iterations than the CG iterations it saves.
+        jumping = gap > 0
+        eta = np.where(jumping, opt.cg_rtol * opt.cg_jump_factor, opt.cg_rtol)
+        if opt.cg_forcing and self.tissue_contact.any():
+            # Against an obstacle that tight first solve stalls Newton (6 of 18 circle-phantom
+            # grasps at 10 mm); the residual-driven tolerance converges them all.
+            rel = np.where(jumping, 1.0, st.rel_res)
+            forced = np.maximum(0.5 * tol / np.maximum(rel, 1e-30), np.minimum(opt.cg_rtol, rel))
+            eta = np.where(self.tissue_contact, forced, eta)
         eta = np.clip(eta, opt.cg_min_rtol, opt.cg_rtol)
         return float(eta[mask].min())
 
