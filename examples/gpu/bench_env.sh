@@ -6,7 +6,8 @@
 #   one      ONE_ENVS (256) sub-envs in one process, the defaults
 #   before   the same with the solver as before 2026-12-19 (--solver-before: a 60-iteration
 #            Newton cap, a fixed CG tolerance, CG products over every tissue)
-#   noforce  ONE_ENVS in one process with a fixed CG tolerance (cg_forcing=False)
+#   noforce  ONE_ENVS in one process with cg_forcing=False (since the evening of 2026-12-19 the
+#            forcing only applies against an obstacle, so for the env's tissues this is the default)
 #   big      BIG_ENVS (1024) sub-envs in one process
 #   central  NUM_ENVS sub-envs in SHARDS CPU worker processes, their FEM solved in one batch by
 #            the parent on the GPU (--central), every sub-env keeping its flap (--keep-tissues)
