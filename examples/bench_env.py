@@ -105,10 +105,10 @@ def _drive(venv, n: int, steps: int, seed: int, warm: int = 3, on_warm=None) -> 
     step_seconds = 0.0
     for k in range(steps + warm):
         if k == warm:
-            start = time.perf_counter()
-            step_seconds = 0.0
             if on_warm is not None:
                 on_warm()
+            start = time.perf_counter()
+            step_seconds = 0.0
         actions = policy.act(obs)
         t0 = time.perf_counter()
         obs, _, term, trunc, infos = venv.step(actions)
@@ -289,9 +289,15 @@ def bench_sharded(args) -> None:
     before: list[dict] = []
     slots = venv.slots
 
+    prepared = {}
+
     def on_warm():
         before.extend(venv.stats())
         if slots is not None:
+            # The one-time build of the central solver (flaps kept) before the timed steps.
+            start = time.perf_counter()
+            if all(t is not None for t in slots.tissues) and slots.prepare():
+                prepared["seconds"] = time.perf_counter() - start
             slots.solve_seconds = slots.build_seconds = 0.0
             slots.builds = 0
 
@@ -314,6 +320,9 @@ def bench_sharded(args) -> None:
             "the time"
         )
         return
+    if prepared:
+        seconds = prepared["seconds"]
+        print(f"  the parent's solver was built before the timed steps ({seconds:.1f} s)")
     builds = max(slots.builds, 1)
     print(
         f"  autoresets: {resets}; the parent's batched FEM solve of all {n} sub-envs: "

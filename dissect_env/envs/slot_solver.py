@@ -73,6 +73,14 @@ class SlotSolver:
         """The ids of the meshes the slots or the built solver hold."""
         return {id(t.mesh) for t in (*self.tissues, *self._built) if t is not None}
 
+    def prepare(self) -> bool:
+        """Build the batched solver now for the slots' current tissues, unless it holds them
+        all already (e.g. before timing steps); True if it built."""
+        if self._solver is not None and all(self.knows(i) for i in range(self.num_slots)):
+            return False
+        self._rebuild()
+        return True
+
     def _rebuild(self) -> BatchSolver:
         missing = [i for i, t in enumerate(self.tissues) if t is None]
         if missing:
