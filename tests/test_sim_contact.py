@@ -183,6 +183,31 @@ def test_batch_with_obstacles_equals_single_solves():
             np.testing.assert_array_equal(got.contact_force, alone.contact_force)
             assert got.penetration <= TOL
     assert np.abs(batch[1].contact_force).sum() > 0  # the ridge pushes the slab
+    # Left out of the solve (None), the ridge tissue changes nothing for the other two.
+    part = BatchSolver([mesh] * 3, mats).solve([bcs[0], None, bcs[2]])
+    assert part[1] is None
+    for i in (0, 2):
+        np.testing.assert_array_equal(part[i].displacement, batch[i].displacement)
+
+
+def test_a_cg_batch_with_an_obstacle_keeps_the_loose_first_solve():
+    """The batch's CG has one tolerance: without an obstacle a load step's first iteration is
+    solved tightly (cg_rtol * cg_jump_factor), but a batch holding a tissue against an
+    obstacle keeps the residual-driven rule, whose loose first solve that tissue needs."""
+    from dissect_env.sim.newton import _StepState
+
+    mesh, _ = _slab()
+    engine = BatchSolver([mesh] * 2, Material(5e3, 0.45), linear_solver="cg").engine
+    state, mask = _StepState(2, np.ones(2)), np.ones(2, dtype=bool)
+    gap, tol = np.ones(2), np.full(2, 1e-4)  # both tissues in a load step's first iteration
+    opt = engine.options
+    engine.set_obstacles([None, None])
+    assert engine._forcing(mask, gap, tol, state) == pytest.approx(opt.cg_rtol * opt.cg_jump_factor)
+    engine.set_obstacles([Obstacle.board(), None])
+    assert engine._forcing(mask, gap, tol, state) == pytest.approx(opt.cg_rtol)
+    assert engine._forcing(np.array([False, True]), gap, tol, state) == pytest.approx(
+        opt.cg_rtol * opt.cg_jump_factor
+    )  # the obstacle tissue not in this solve
 
 
 def test_obstacle_rejects_bad_input():

@@ -101,8 +101,9 @@ def mesh_key(mesh) -> str:
     """A digest of a mesh's nodes and tets: the parent keeps one object per distinct mesh, so
     the same flap sent by several shards (a shared tissue pool) is prepared once."""
     h = hashlib.blake2b(digest_size=16)
-    h.update(np.ascontiguousarray(mesh.nodes).tobytes())
-    h.update(np.ascontiguousarray(mesh.tets).tobytes())
+    for a in (np.ascontiguousarray(mesh.nodes), np.ascontiguousarray(mesh.tets)):
+        h.update(f"{a.dtype.str}{a.shape}".encode())
+        h.update(a.tobytes())
     return h.hexdigest()
 
 
@@ -119,6 +120,12 @@ class _RemoteSlots(SlotSolver):
     def set_tissue(self, i: int, tissue: SlotTissue) -> None:
         super().set_tissue(i, tissue)
         self._changed[i] = tissue
+
+    def prepare(self) -> bool:
+        raise RuntimeError("a shard's solves are built and run by the parent")
+
+    def _rebuild(self):
+        raise RuntimeError("a shard's solves are built and run by the parent")
 
     def solve(self, problems: list) -> list:
         asked = [(i, p) for i, p in enumerate(problems) if p is not None]

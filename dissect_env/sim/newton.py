@@ -125,16 +125,16 @@ class SolverOptions:
             "superlu" (CPU) or "cg" (Warp CG, any device).
         cg_rtol: relative tolerance of the CG solves (the loosest one with `cg_forcing`).
         cg_min_rtol: the strictest CG tolerance `cg_forcing` may ask for.
-        cg_forcing: for tissues against an obstacle, choose each CG tolerance from the Newton
-            residual (inexact Newton): about the residual itself far from the solution, what
-            the last step needs near it. On by default: with the fixed tolerances instead,
-            Newton stalled on lifts against a contact (on the circle phantom, 6 of 18 grasps
-            stalled at their 10 mm lift, 200 iterations; with forcing all 108 lift solves
-            converged). Tissues without an obstacle keep the fixed tolerances, which on the
-            env's grasps (32 sub-envs, 16 steps, the scripted policy) took 615 CG iterations of
-            the batch per step and a largest Newton count per step of 5.8 on average, against
-            874 and 8.8 with forcing (`examples/results/solver-2026-12-19/
-            vector_cg_tolerances.txt`).
+        cg_forcing: for a batch with a tissue against an obstacle, choose each CG tolerance
+            from the Newton residual (inexact Newton): about the residual itself far from the
+            solution, what the last step needs near it. On by default: with the fixed
+            tolerances instead, Newton stalled on lifts against a contact (on the circle
+            phantom, 6 of 18 grasps stalled at their 10 mm lift, 200 iterations; with forcing
+            all 108 lift solves converged). Batches without an obstacle keep the fixed
+            tolerances, which on the env's grasps (32 sub-envs, 16 steps, the scripted policy)
+            took 615 CG iterations of the batch per step and a largest Newton count per step
+            of 5.8 on average, against 874 and 8.8 with forcing
+            (`examples/results/solver-2026-12-19/vector_cg_tolerances.txt`).
         cg_jump_factor: with the fixed tolerances, `cg_rtol` is multiplied by this in the
             first iteration of a load step (0.01 took the benchmark lift from 20 to 13 Newton
             and 1100 to 1020 CG iterations).
@@ -929,7 +929,7 @@ class Engine:
         if self.contact_on:
             # The contact forces at the final state of every tissue (the last evaluation of a
             # tissue that stopped unconverged may predate its last step).
-            self._evaluate(np.ones(T, dtype=bool), np.zeros(T, dtype=bool), np.zeros(T, dtype=bool))
+            self._evaluate(~idle, np.zeros(T, dtype=bool), np.zeros(T, dtype=bool))
             fc_all = self.contact_force.numpy()
         outcomes: list[SolveResult | None] = []
         for i in range(T):
@@ -1072,14 +1072,15 @@ class Engine:
         # The first iteration of a load step spreads the grasp's move over the tissue; a rough
         # solve there costs more Newton iterations than the CG iterations it saves.
         jumping = gap > 0
-        eta = np.where(jumping, opt.cg_rtol * opt.cg_jump_factor, opt.cg_rtol)
-        if opt.cg_forcing and self.tissue_contact.any():
+        if opt.cg_forcing and (mask & self.tissue_contact).any():
             # Against an obstacle that tight first solve stalls Newton (6 of 18 circle-phantom
-            # grasps at 10 mm); the residual-driven tolerance converges them all.
+            # grasps at 10 mm); the residual-driven tolerance converges them all. The batch's
+            # CG has one tolerance, so a batch with such a tissue follows this rule throughout.
             rel = np.where(jumping, 1.0, st.rel_res)
-            forced = np.maximum(0.5 * tol / np.maximum(rel, 1e-30), np.minimum(opt.cg_rtol, rel))
-            eta = np.where(self.tissue_contact, forced, eta)
-        eta = np.clip(eta, opt.cg_min_rtol, opt.cg_rtol)
+            eta = np.maximum(0.5 * tol / np.maximum(rel, 1e-30), np.minimum(opt.cg_rtol, rel))
+            eta = np.clip(eta, opt.cg_min_rtol, opt.cg_rtol)
+        else:
+            eta = np.where(jumping, opt.cg_rtol * opt.cg_jump_factor, opt.cg_rtol)
         return float(eta[mask].min())
 
     def _increments(self, mask: np.ndarray, step: np.ndarray):
