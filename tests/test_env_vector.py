@@ -252,3 +252,14 @@ def test_pooled_sub_env_matches_the_single_pooled_env_across_autoresets(pool):
 def test_bad_pool_arguments(kwargs, name):
     with pytest.raises(ValueError, match=name):
         TissueRetractionVectorEnv(2, **kwargs)
+
+
+def test_sub_envs_share_one_arm_model_and_a_foreign_one_is_refused():
+    """The vector env builds the PSM model once for all its sub-envs (read-only), and an env
+    given a model for another port refuses it."""
+    venv = TissueRetractionVectorEnv(3)
+    assert all(e.psm is venv.envs[0].psm for e in venv.envs)
+    other = TissueRetractionEnv(port=(0.08, 0.0, 0.10))
+    with pytest.raises(ValueError, match="psm"):
+        TissueRetractionEnv(psm=other.psm)
+    assert TissueRetractionEnv(psm=venv.envs[0].psm).psm is venv.envs[0].psm

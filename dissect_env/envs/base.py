@@ -251,7 +251,7 @@ class TissueSceneEnv(gym.Env):
 
     metadata: ClassVar[dict] = {"render_modes": ["rgb_array"], "render_fps": 10}
 
-    def __init__(self, config: SceneConfig, render_mode: str | None = None):
+    def __init__(self, config: SceneConfig, render_mode: str | None = None, psm: PSM | None = None):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(
                 f"render_mode: expected None or one of {self.metadata['render_modes']}, "
@@ -261,13 +261,14 @@ class TissueSceneEnv(gym.Env):
         self.render_mode = render_mode
         self.camera = make_camera(config)
         # One arm's kinematics is cheapest on the CPU whatever `device` is (the vector env
-        # batches the arms of all its tissues into one call).
-        self.psm = PSM(
-            base_pose_from_port(config.port, config.port_target),
-            device="cpu",
-            dtype=torch.float64,
-            backend="dh",
-        )
+        # batches the arms of all its tissues into one call, and gives them one shared `psm`:
+        # the model is read-only once built, and building it takes about 50 ms).
+        base = base_pose_from_port(config.port, config.port_target)
+        if psm is None:
+            psm = PSM(base, device="cpu", dtype=torch.float64, backend="dh")
+        elif not (isinstance(psm, PSM) and np.allclose(psm.base_pose, base, atol=1e-12)):
+            raise ValueError("psm: expected a PSM whose base pose is the config's port")
+        self.psm = psm
         self._q_lower, self._q_upper = self.psm.joint_limits
         self.mesh: TetMesh | None = None
         self.attached: np.ndarray | None = None

@@ -251,7 +251,9 @@ class TissueRetractionEnv(TissueSceneEnv):
     `gym.make("TissueRetraction-v0", config=None, render_mode=None, **overrides)`: `config` is a
     `TissueRetractionConfig` (default `default_config()`); keyword overrides replace its fields
     (e.g. `exposure_threshold=0.6`). `render_mode="rgb_array"` draws the camera view and a 3D
-    view (matplotlib, slower than a step). `depth_image()` and `point_cloud()` give the
+    view (matplotlib, slower than a step). `psm` (keyword) shares an arm model built by
+    another env with the same port (what the vector env does). `depth_image()` and
+    `point_cloud()` give the
     camera's data; `info` at reset holds the mesh, the attachments and the dissection line
     (privileged), and the camera's position (`camera_position`, world m: the calibrated
     extrinsics a robot knows).
@@ -267,10 +269,12 @@ class TissueRetractionEnv(TissueSceneEnv):
         self,
         config: TissueRetractionConfig | None = None,
         render_mode: str | None = None,
+        *,
+        psm=None,
         **overrides,
     ):
         config = make_config(config, **overrides)
-        super().__init__(config, render_mode)
+        super().__init__(config, render_mode, psm)
         self.config: TissueRetractionConfig = config
         self.action_space = spaces.Box(-1.0, 1.0, shape=(4,), dtype=np.float32)
         self.observation_space = self._make_observation_space()

@@ -213,7 +213,7 @@ class PooledRetractionEnv(TissueRetractionEnv):
     Args:
         pool: the TissuePool (None: draw fresh flaps as `TissueRetractionEnv`; the vector env
             sets `pool` after building its sub-envs).
-        config, render_mode, overrides: as `TissueRetractionEnv`.
+        config, render_mode, psm, overrides: as `TissueRetractionEnv`.
     """
 
     def __init__(
@@ -221,9 +221,11 @@ class PooledRetractionEnv(TissueRetractionEnv):
         pool: TissuePool | None,
         config: TissueRetractionConfig | None = None,
         render_mode: str | None = None,
+        *,
+        psm=None,
         **overrides,
     ):
-        super().__init__(config, render_mode, **overrides)
+        super().__init__(config, render_mode, psm=psm, **overrides)
         if pool is not None:
             check_pool(pool, self.config)
         self.pool = pool

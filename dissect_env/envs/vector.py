@@ -95,17 +95,13 @@ class TissueRetractionVectorEnv(VectorEnv):
                 f"autoreset_mode: expected one of {[m.value for m in AutoresetMode]}, "
                 f"got {autoreset_mode!r}"
             ) from exc
-        if tissue_pool is None:
-            self.envs = [
-                TissueRetractionEnv(config, render_mode=render_mode, **overrides)
-                for _ in range(num_envs)
-            ]
-        else:
-            self.envs = [
-                PooledRetractionEnv(None, config, render_mode=render_mode, **overrides)
-                for _ in range(num_envs)
-            ]
-        first = self.envs[0]
+        make = TissueRetractionEnv if tissue_pool is None else _pooled
+        first = make(config, render_mode=render_mode, **overrides)
+        # The sub-envs share the first one's arm model (read-only; 50 ms each to build).
+        self.envs = [first] + [
+            make(config, render_mode=render_mode, psm=first.psm, **overrides)
+            for _ in range(num_envs - 1)
+        ]
         if tissue_pool is not None and first.config.tissue != "random":
             raise ValueError(
                 f"tissue_pool: only for tissue='random', got tissue={first.config.tissue!r}"
@@ -339,6 +335,11 @@ class TissueRetractionVectorEnv(VectorEnv):
 # faces can hold the maximum or minimum: far above the float64 rounding of the bounds, far
 # below any difference that the max or min could resolve.
 _BOUND_SLACK = 1e-9
+
+
+def _pooled(config, **kwargs) -> PooledRetractionEnv:
+    """A sub-env that draws from the pool the vector env gives it after construction."""
+    return PooledRetractionEnv(None, config, **kwargs)
 
 
 def _same(items: list, key: list) -> bool:
