@@ -27,7 +27,7 @@ import numpy as np
 from agents.prior import camera_prior
 from dissect_env.envs.geometry import GreenStrain, dissection_line, exposure_groups
 from dissect_env.sensing import Scene, board
-from dissect_env.sim import BoundaryConditions, StaticSolver
+from dissect_env.sim import SOLVE_ERRORS, BoundaryConditions, StaticSolver
 
 SOURCES = ("banet", "banet_weighted", "zero", "all", "prior", "oracle")
 
@@ -299,7 +299,7 @@ class DigitalTwin:
             )
             try:
                 res = self.solver.solve(bcs, x0=self.u[k])
-            except (RuntimeError, ArithmeticError, np.linalg.LinAlgError):
+            except SOLVE_ERRORS:
                 res = None
             if res is not None and res.converged and np.isfinite(res.displacement).all():
                 self.u[k] = np.asarray(res.displacement, dtype=np.float64).copy()

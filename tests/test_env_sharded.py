@@ -124,16 +124,21 @@ def test_central_solve_builds_once_when_the_tissues_stay(pool):
         venv.close()
 
 
+def _step_with_shard_1_killed(venv) -> None:
+    """Reset, kill shard 1's process, and check that the next step names it."""
+    venv.reset(seed=0)
+    venv._procs[1].kill()
+    venv._procs[1].join()
+    with pytest.raises(RuntimeError, match="shard 1"):
+        venv.step(np.zeros((venv.num_envs, 4), dtype=np.float32))
+
+
 def test_central_solve_with_a_dead_shard_breaks_and_closes_the_waiting_one(pool):
     """A shard that dies mid-step breaks the env; the other, waiting for the parent's solve,
     still ends when the env closes."""
     venv = ShardedRetractionVectorEnv(2, 2, central_solve=True, num_points=8, tissue_pool=pool)
     try:
-        venv.reset(seed=0)
-        venv._procs[1].kill()
-        venv._procs[1].join()
-        with pytest.raises(RuntimeError, match="shard 1"):
-            venv.step(np.zeros((2, 4), dtype=np.float32))
+        _step_with_shard_1_killed(venv)
         with pytest.raises(RuntimeError, match="failed earlier"):
             venv.step(np.zeros((2, 4), dtype=np.float32))
     finally:
@@ -234,11 +239,7 @@ def test_a_failed_exchange_marks_the_env_broken_and_close_still_ends_it(pool, mo
     assert not any(p.is_alive() for p in venv._procs)
     other = ShardedRetractionVectorEnv(2, 2, num_points=8, tissue_pool=pool)
     try:
-        other.reset(seed=0)
-        other._procs[1].kill()
-        other._procs[1].join()
-        with pytest.raises(RuntimeError, match="shard 1"):
-            other.step(np.zeros((2, 4), dtype=np.float32))
+        _step_with_shard_1_killed(other)
     finally:
         other.close()
 

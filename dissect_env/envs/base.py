@@ -43,7 +43,14 @@ import torch
 
 from dissect_env.envs.geometry import point_surface_distance
 from dissect_env.sensing import Scene, board, instrument_mesh
-from dissect_env.sim import BoundaryConditions, Material, SolveResult, SolverOptions, StaticSolver
+from dissect_env.sim import (
+    SOLVE_ERRORS,
+    BoundaryConditions,
+    Material,
+    SolveResult,
+    SolverOptions,
+    StaticSolver,
+)
 from dissect_env.tissue import TetMesh
 from robots import PSM, TOOL_TIP_LENGTH, Camera, base_pose_from_port
 from robots.camera import CameraIntrinsics, D435_DEPTH_848x480
@@ -468,7 +475,7 @@ class TissueSceneEnv(gym.Env):
         bcs, x0 = request
         try:
             return self._solver.solve(bcs, x0=x0)
-        except (RuntimeError, ArithmeticError, np.linalg.LinAlgError):
+        except SOLVE_ERRORS:
             return None
 
     def _accept(self, result: SolveResult | None, snapshot: _Snapshot) -> bool:

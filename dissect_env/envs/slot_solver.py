@@ -19,11 +19,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from dissect_env.sim import BatchSolver, BoundaryConditions, Material, SolveResult, SolverOptions
+from dissect_env.sim import (
+    SOLVE_ERRORS,
+    BatchSolver,
+    BoundaryConditions,
+    Material,
+    SolveResult,
+    SolverOptions,
+)
 from dissect_env.tissue import TetMesh
-
-# What a failed build or solve raises; the step then reports solver failure instead.
-SOLVE_ERRORS = (RuntimeError, ArithmeticError, np.linalg.LinAlgError)
 
 
 @dataclass(frozen=True, eq=False)
@@ -124,4 +128,4 @@ class SlotSolver:
         except SOLVE_ERRORS:
             solved = [None] * self.num_slots
         self.solve_seconds += time.perf_counter() - start
-        return [solved[i] if p is not None else None for i, p in enumerate(problems)]
+        return solved

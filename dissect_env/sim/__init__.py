@@ -15,10 +15,12 @@ from dissect_env.sim.contact import Obstacle
 from dissect_env.sim.grasp import displacement_grasp, force_grasp, select_grasp_nodes
 from dissect_env.sim.material import MODELS, Material
 from dissect_env.sim.newton import SolverOptions
+from dissect_env.sim.result import SOLVE_ERRORS
 from dissect_env.sim.solver import SolveResult, StaticSolver
 
 __all__ = [
     "MODELS",
+    "SOLVE_ERRORS",
     "BatchSolver",
     "BoundaryConditions",
     "Material",

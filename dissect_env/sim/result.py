@@ -6,6 +6,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+# What a solve may raise on a problem it cannot handle (a singular system, a non-finite
+# state); callers that must go on (an env step, a twin) catch these and report a failure.
+SOLVE_ERRORS = (RuntimeError, ArithmeticError, np.linalg.LinAlgError)
+
 
 @dataclass(frozen=True, eq=False)
 class SolveResult:

@@ -92,19 +92,23 @@ def tissue_setup(
     return TissueSetup(constrained, target, f_ext.astype(np.float32), x0, bcs.obstacle)
 
 
+def _too_deep(b: BoundaryConditions | None, r: SolveResult | None) -> bool:
+    """A converged tissue (not left out of the solve) sunk beyond its obstacle's tolerance."""
+    return (
+        b is not None
+        and b.obstacle is not None
+        and r.converged
+        and r.penetration > b.obstacle.tolerance
+    )
+
+
 def enforce_penetration(solve, bcs: list[BoundaryConditions], results: list[SolveResult]):
     """Re-solve (warm) the converged tissues that sink deeper than their obstacle's tolerance
     with a stiffer penalty; `solve(bcs_list, x0_list)` solves the tissues whose boundary
     conditions are not None. Counts accumulate."""
     bcs, results = list(bcs), list(results)
     for _ in range(_STIFFEN_TRIES):
-        deep = [
-            b is not None
-            and b.obstacle is not None
-            and r.converged
-            and r.penetration > b.obstacle.tolerance
-            for b, r in zip(bcs, results, strict=True)
-        ]
+        deep = [_too_deep(b, r) for b, r in zip(bcs, results, strict=True)]
         if not any(deep):
             break
         bcs = [
@@ -134,10 +138,7 @@ def enforce_penetration(solve, bcs: list[BoundaryConditions], results: list[Solv
         ]
     out = []
     for b, r in zip(bcs, results, strict=True):
-        if b is None:  # left out of the solve
-            out.append(r)
-            continue
-        if b.obstacle is not None and r.converged and r.penetration > b.obstacle.tolerance:
+        if _too_deep(b, r):
             r = dataclasses.replace(
                 r,
                 converged=False,
