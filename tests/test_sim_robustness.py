@@ -1,19 +1,24 @@
 """Hard cases of dissect_env.sim: a tissue held only by its grasp, ill-posed supports, loads
-that collapse tets (which must fail fast and say why), large rotations under a force."""
+that collapse tets (which must fail fast and say why), large rotations under a force, a
+grasped flap whose Newton crawls along a soft mode."""
 
 from __future__ import annotations
+
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from dissect_env.sim import (
+    BoundaryConditions,
     Material,
+    SolverOptions,
     StaticSolver,
     displacement_grasp,
     force_grasp,
     select_grasp_nodes,
 )
-from dissect_env.tissue import box_mesh
+from dissect_env.tissue import TetMesh, box_mesh
 from dissect_env.tissue.mesh import signed_volumes
 
 
@@ -177,3 +182,57 @@ def test_warm_start_outside_the_log_barrier_domain_is_reported():
     res = solver.solve(displacement_grasp(mesh, fixed, grasp, (0.0, 0.0, 0.01)), x0=x0)
     assert not res.converged and "outside the material's domain" in res.message, res.message
     assert res.newton_iterations == 0 and np.isfinite(res.displacement).all()
+
+
+def _crawling_grasp():
+    """A problem of the env (32 sub-envs, the scripted policy, pool seed 0) on which Newton
+    crawls: a grasped flap that folds, the residual flat near 2e-2 for 60 iterations."""
+    d = np.load(Path(__file__).parent / "data" / "crawling_grasp.npz")
+    mesh = TetMesh.from_arrays(d["nodes"], d["tets"])
+    material = Material(
+        float(d["young"]), float(d["poisson"]), float(d["density"]), str(d["model"])
+    )
+    bcs = BoundaryConditions(
+        fixed_nodes=d["fixed_nodes"],
+        prescribed_nodes=d["prescribed_nodes"],
+        prescribed_displacement=d["prescribed_displacement"],
+    )
+    return mesh, material, bcs, d["x0"]
+
+
+@pytest.mark.parametrize("linear_solver", ["direct", "cg"])
+def test_longer_steps_end_a_crawl_along_a_soft_mode(linear_solver):
+    mesh, material, bcs, x0 = _crawling_grasp()
+    results = {}
+    for expansions in (0, 3):
+        options = SolverOptions(
+            rtol=1e-3, max_iterations=60, max_expansions=expansions, linear_solver=linear_solver
+        )
+        results[expansions] = StaticSolver(mesh, material, options=options).solve(bcs, x0=x0)
+    crawl, expanded = results[0], results[3]
+    # Without expansions the direct solver stalls at the cap; the CG's looser steps get
+    # through, but only after 55 iterations.
+    assert crawl.newton_iterations >= 50
+    if linear_solver == "direct":
+        assert not crawl.converged and "stalled" in crawl.message
+    assert expanded.converged and expanded.residual <= 1e-3
+    assert expanded.newton_iterations <= 30
+    # No higher in energy than where the crawl ended (the same equilibrium where the CG's
+    # crawl gets there), the grasp on target.
+    assert expanded.energy_history[-1] <= crawl.energy_history[-1] + 1e-8
+    moved = expanded.displacement[bcs.prescribed_nodes]
+    assert np.allclose(moved, bcs.prescribed_displacement, atol=1e-6)
+    assert np.isfinite(expanded.displacement).all()
+
+
+def test_env_solver_options_expand_crawling_steps():
+    from dissect_env.envs.base import SceneConfig
+
+    assert SceneConfig().solver.max_expansions == 3
+    assert SolverOptions().max_expansions == 0  # the data pipeline's solves stay as they were
+
+
+@pytest.mark.parametrize("kwargs", [{"max_expansions": -1}, {"expand_after": 0}])
+def test_bad_expansion_options_are_refused(kwargs):
+    with pytest.raises(ValueError, match="max_expansions, expand_after"):
+        SolverOptions(**kwargs)

@@ -63,7 +63,10 @@ def _env_solver_options() -> SolverOptions:
     # cap of 60 Newton iterations bounds the time of a step that cannot converge. (A cap of 30
     # loses no converged solve with the direct solver, but with the CG that CUDA uses some
     # converge only after 30-56 iterations: 22 failures in 744 scripted-policy solves against 8.)
-    return SolverOptions(rtol=1e-3, max_iterations=60)
+    # A grasped flap that buckles or folds under the tool crawls along a soft mode: up to 3
+    # doublings of a crawling Newton's full step (see SolverOptions.max_expansions) turned the
+    # 16 failed solves of 742 on the scripted policy's grasps into none.
+    return SolverOptions(rtol=1e-3, max_iterations=60, max_expansions=3)
 
 
 @dataclass(frozen=True)

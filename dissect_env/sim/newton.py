@@ -147,6 +147,17 @@ class SolverOptions:
         max_collapse_retries: load steps that may fail because a tet reached the det F
             floor (`min_jacobian`) before the solve gives up: such a load path runs into a
             collapse, and smaller steps only home in on where.
+        max_expansions: doublings of an accepted full step that a crawling Newton may take
+            while each lowers the energy further (0: none, the default, which keeps the data
+            pipeline's samples as they were; the env uses 3). A tissue that buckles or
+            folds slides along a soft mode: projected Newton takes full steps of about the
+            same length, the energy falls by about the same amount each time and the
+            residual stays flat near 1e-2, until the iteration cap. On the env's grasps (32
+            sub-envs x 50 steps, the scripted policy, direct solver) 16 solves failed that
+            way and a step's largest Newton count averaged 19.0; with 3 doublings none failed
+            and it averaged 8.2 (`examples/results/solver-2026-12-20/`).
+        expand_after: a load step counts as crawling, and may expand, once its residual has
+            not halved for this many iterations.
     """
 
     rtol: float = 1e-4
@@ -176,6 +187,8 @@ class SolverOptions:
     cg_skip_idle: bool = True
     rigid_start: bool = True
     max_collapse_retries: int = 2
+    max_expansions: int = 0
+    expand_after: int = 3
 
     def __post_init__(self) -> None:
         if not 0 < self.rtol < 1:
@@ -185,6 +198,11 @@ class SolverOptions:
         if min(self.max_iterations, self.max_step_iterations, self.stall_iterations) < 1:
             raise ValueError(
                 "max_iterations, max_step_iterations, stall_iterations: expected positive integers"
+            )
+        if self.max_expansions < 0 or self.expand_after < 1:
+            raise ValueError(
+                f"max_expansions, expand_after: expected an integer >= 0 and one >= 1, got "
+                f"{self.max_expansions} and {self.expand_after}"
             )
         if self.max_collapse_retries < 0:
             raise ValueError(
@@ -892,7 +910,8 @@ class Engine:
             st.force_project |= redo
             st.need_factor |= redo
             search = solving & descent
-            alpha = self._line_search(search, slope, f_dot_d, jumping)
+            crawling = st.step_it - st.mark_it >= opt.expand_after
+            alpha = self._line_search(search, slope, f_dot_d, jumping, expand=crawling)
             # A partial jump that takes the constrained nodes less than the smallest load
             # increment further would shrink the load step below it: count it as failed.
             crawl = search & jumping & (alpha < 1.0)
@@ -905,7 +924,7 @@ class Engine:
             st.creep = np.where(search, np.where(creep, st.creep + 1, 0), st.creep)
             accepted = search & (alpha > 0)
             # After a jump the state is far from balance: project the next tangent again.
-            st.last_full = np.where(solving, accepted & (alpha == 1.0) & ~jumping, st.last_full)
+            st.last_full = np.where(solving, accepted & (alpha >= 1.0) & ~jumping, st.last_full)
             # A shortened step means the model was poor: take a fresh tangent next time.
             st.need_factor |= accepted & (alpha < 1.0)
             if accepted.any():
@@ -1129,8 +1148,9 @@ class Engine:
             dw, dw_abs = dw + nsums[0], dw_abs + nsums[1]
         return dw, dw_abs, self._min_jac(self.jac_new)
 
-    def _line_search(self, mask, slope, f_dot_d, jumping) -> np.ndarray:
-        """Per-tissue step length in (0, 1], or 0 where no acceptable step was found."""
+    def _line_search(self, mask, slope, f_dot_d, jumping, expand=None) -> np.ndarray:
+        """Per-tissue step length in (0, 1], or 0 where no acceptable step was found; the
+        tissues in `expand` whose full step passed may take up to 2**max_expansions."""
         opt = self.options
         T = self.T
         alpha = np.zeros(T)
@@ -1139,6 +1159,7 @@ class Engine:
             return alpha
         jmin_now = self._min_jac(self.jac)
         trial = np.where(mask, 1.0, 0.0)
+        change = np.zeros(T)  # the potential energy change of the accepted step
         pending = mask.copy()
         for _ in range(opt.max_backtracks):
             dw, dw_abs, jmin = self._increments(pending, trial)
@@ -1159,8 +1180,35 @@ class Engine:
             ok &= jumping | armijo
             good = pending & ok
             alpha = np.where(good, trial, alpha)
+            change = np.where(good, d_pi, change)
             pending &= ~ok
             if not pending.any():
                 break
             trial = np.where(pending, trial * 0.5, trial)
+        if expand is not None and opt.max_expansions > 0:
+            grow = expand & (alpha == 1.0) & ~jumping
+            alpha = self._expand(grow, alpha, change, f_dot_d, jmin_now)
+        return alpha
+
+    def _expand(self, mask, alpha, change, f_dot_d, jmin_now) -> np.ndarray:
+        """Double the accepted full steps of `mask` while each doubling lowers the energy
+        further: a crawling Newton (a tissue sliding along a soft mode, the residual flat and
+        the energy falling by the same amount each iteration) then covers the slide in fewer
+        iterations."""
+        opt = self.options
+        pending = mask.copy()
+        best = change.copy()
+        for _ in range(opt.max_expansions):
+            if not pending.any():
+                break
+            trial = np.where(pending, 2.0 * alpha, alpha)
+            dw, _, jmin = self._increments(pending, trial)
+            d_pi = dw - trial * f_dot_d
+            ok = np.isfinite(d_pi) & (d_pi < best)
+            if opt.prevent_inversion:
+                ok &= (jmin >= np.minimum(opt.min_jacobian, jmin_now)) | (jmin_now <= 0)
+            good = pending & ok
+            alpha = np.where(good, trial, alpha)
+            best = np.where(good, d_pi, best)
+            pending &= ok
         return alpha
