@@ -263,6 +263,11 @@ def bench_vector(args) -> None:
     )
 
 
+def _span(values) -> str:
+    """'low-high' of `values` with one decimal."""
+    return f"{min(values):.1f}-{max(values):.1f}"
+
+
 def bench_sharded(args) -> None:
     """The sharded vector env: `args.shards` worker processes of batched vector envs."""
     from dissect_env.envs.sharded import ShardedRetractionVectorEnv
@@ -285,6 +290,13 @@ def bench_sharded(args) -> None:
         f"{' (the FEM solved here, the rest on CPU in the shards)' if args.central else ''}"
         f" started in "
         f"{time.perf_counter() - t0:.1f} s"
+    )
+    pooled = [shard["pool_seconds"] for shard in venv.stats()]
+    print(
+        f"  start-up: pool meshed here in {venv.pool_seconds:.1f} s; per shard, process start "
+        f"{_span([t['spawn'] for t in venv.start_seconds])} s, vector env "
+        f"{_span([t['build'] for t in venv.start_seconds])} s (of which pool prepared "
+        f"{_span(pooled)} s)"
     )
     before: list[dict] = []
     slots = venv.slots

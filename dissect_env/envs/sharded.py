@@ -145,20 +145,30 @@ class _RemoteSlots(SlotSolver):
         return out
 
 
-def _worker(conn, num_envs: int, kwargs: dict, central: bool) -> None:
-    """A shard: builds its vector env, then answers commands until "close"."""
+def _worker(conn, num_envs: int, kwargs: dict, central: bool, spawned: float) -> None:
+    """A shard: builds its vector env, then answers commands until "close" (`spawned`: the
+    parent's wall clock when it started this process)."""
     # Ctrl-C reaches the whole process group: the parent decides what happens to the workers.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    entered = time.time()
     try:
         import torch
 
         torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1") or 1))
         from dissect_env.envs.vector import TissueRetractionVectorEnv
 
+        start = time.perf_counter()
         venv = TissueRetractionVectorEnv(num_envs, **kwargs)
         if central:
             venv._slots = _RemoteSlots(conn, num_envs)
-        conn.send(("ok", (venv.single_observation_space, venv.single_action_space, venv.metadata)))
+        # Where a shard's start-up time goes (the pool's share is in venv.pool_seconds).
+        timing = {
+            # The interpreter's start, the imports (torch, Warp, the env) and the arguments.
+            "spawn": entered - spawned,
+            "build": time.perf_counter() - start,
+        }
+        spaces = (venv.single_observation_space, venv.single_action_space, venv.metadata)
+        conn.send(("ok", (*spaces, timing)))
     except BaseException:
         conn.send(("error", traceback.format_exc()))
         conn.close()
@@ -240,6 +250,7 @@ class ShardedRetractionVectorEnv(VectorEnv):
         num_envs, shards = int(num_envs), int(shards)
         self._closed_workers = True
         self._broken: str | None = None
+        self.pool_seconds = 0.0  # meshing the pool here, when given as an int
         own = set(inspect.signature(TissueRetractionVectorEnv.__init__).parameters)
         overrides = {k: v for k, v in kwargs.items() if k not in own}
         config = make_config(kwargs.get("config"), **overrides)  # checked here, before spawning
@@ -251,7 +262,9 @@ class ShardedRetractionVectorEnv(VectorEnv):
                 raise ValueError(
                     f"tissue_pool: only for tissue='random', got tissue={config.tissue!r}"
                 )
+            start = time.perf_counter()
             tissue_pool = TissuePool(int(tissue_pool), seed, config.tissue_config, workers)
+            self.pool_seconds = time.perf_counter() - start
         if tissue_pool is not None:
             kwargs["tissue_pool"] = tissue_pool
         self.slots: SlotSolver | None = None
@@ -270,7 +283,9 @@ class ShardedRetractionVectorEnv(VectorEnv):
             for size in self.sizes:
                 parent, child = ctx.Pipe()
                 proc = ctx.Process(
-                    target=_worker, args=(child, size, kwargs, central_solve), daemon=True
+                    target=_worker,
+                    args=(child, size, kwargs, central_solve, time.time()),
+                    daemon=True,
                 )
                 proc.start()
                 child.close()
@@ -278,11 +293,13 @@ class ShardedRetractionVectorEnv(VectorEnv):
                 self._procs.append(proc)
         self._closed_workers = False
         try:
-            first = self._receive(range(shards))[0]
+            ready = self._receive(range(shards))
         except BaseException:
             self._stop_workers()
             raise
-        single_obs, single_act, metadata = first
+        single_obs, single_act, metadata, _ = ready[0]
+        # Per shard: seconds to start the process and to build its vector env.
+        self.start_seconds = [r[3] for r in ready]
         self.single_observation_space = single_obs
         self.single_action_space = single_act
         self.observation_space = batch_space(single_obs, num_envs)
