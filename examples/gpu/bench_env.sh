@@ -40,7 +40,7 @@ for run in ${RUNS:-sharded one}; do
     big) log "vector env on CUDA, one process, ${BIG_ENVS:-1024} sub-envs"
       bench 240 "$OUT/bench_env_cuda_big.txt" --num-envs ${BIG_ENVS:-1024} --steps ${STEPS_BIG:-10} $POOL_ARGS ;;
     central) log "vector env, ${SHARDS:-14} CPU shards, the FEM of all in one batch on CUDA, flaps kept"
-      bench 240 "$OUT/bench_env_central_cuda.txt" --num-envs ${NUM_ENVS:-1024} --shards ${SHARDS:-14} --central --keep-tissues --steps ${STEPS:-30} $POOL_ARGS ;;
+      bench ${CENTRAL_SECONDS:-240} "$OUT/bench_env_central_cuda.txt" --num-envs ${NUM_ENVS:-1024} --shards ${SHARDS:-14} --central --keep-tissues --steps ${STEPS:-30} $POOL_ARGS ;;
     central_resample) log "vector env, ${SHARDS:-14} CPU shards, the FEM of all in one batch on CUDA, new flaps"
       bench 240 "$OUT/bench_env_central_resample_cuda.txt" --num-envs ${NUM_ENVS:-1024} --shards ${SHARDS:-14} --central --steps ${STEPS:-30} $POOL_ARGS ;;
     *) echo "RUNS: unknown run '$run' (expected sharded, one, before, noforce, big, central, central_resample)" ;;
