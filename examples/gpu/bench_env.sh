@@ -11,6 +11,7 @@
 #   big      BIG_ENVS (1024) sub-envs in one process
 #   central  NUM_ENVS sub-envs in SHARDS CPU worker processes, their FEM solved in one batch by
 #            the parent on the GPU (--central), every sub-env keeping its flap (--keep-tissues)
+#            (time limit CENTRAL_SECONDS, default 240)
 #   central_resample  the same, a new flap at every reset (the parent's solver rebuilds)
 source "$(dirname "$0")/common.sh"
 T0=$(date +%s)
