@@ -293,7 +293,7 @@ def bench_sharded(args) -> None:
     )
     pooled = [shard["pool_seconds"] for shard in venv.stats()]
     print(
-        f"  start-up: pool meshed here in {venv.pool_seconds:.1f} s; per shard, process start "
+        f"  start-up: pool meshed here in {venv.pool_mesh_seconds:.1f} s; per shard, process start "
         f"{_span([t['spawn'] for t in venv.start_seconds])} s, vector env "
         f"{_span([t['build'] for t in venv.start_seconds])} s (of which pool prepared "
         f"{_span(pooled)} s)"

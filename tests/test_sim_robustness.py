@@ -17,6 +17,7 @@ from dissect_env.sim import (
     displacement_grasp,
     force_grasp,
     select_grasp_nodes,
+    solve_batch,
 )
 from dissect_env.tissue import TetMesh, box_mesh
 from dissect_env.tissue.mesh import signed_volumes
@@ -216,7 +217,7 @@ def test_longer_steps_end_a_crawl_along_a_soft_mode(linear_solver):
     if linear_solver == "direct":
         assert not crawl.converged and "stalled" in crawl.message
     assert expanded.converged and expanded.residual <= 1e-3
-    assert expanded.newton_iterations <= 30
+    assert expanded.newton_iterations <= crawl.newton_iterations // 2 + 5
     # No higher in energy than where the crawl ended (the same equilibrium where the CG's
     # crawl gets there), the grasp on target.
     assert expanded.energy_history[-1] <= crawl.energy_history[-1] + 1e-8
@@ -232,7 +233,21 @@ def test_env_solver_options_expand_crawling_steps():
     assert SolverOptions().max_expansions == 0  # the data pipeline's solves stay as they were
 
 
-@pytest.mark.parametrize("kwargs", [{"max_expansions": -1}, {"expand_after": 0}])
+def test_expanded_solves_in_a_batch_equal_the_single_solves():
+    mesh, material, bcs, x0 = _crawling_grasp()
+    options = SolverOptions(rtol=1e-3, max_iterations=60, max_expansions=3)
+    single = StaticSolver(mesh, material, options=options).solve(bcs, x0=x0)
+    cold = StaticSolver(mesh, material, options=options).solve(bcs)
+    batch = solve_batch([mesh, mesh], [material, material], [bcs, bcs], [x0, None], options=options)
+    for one, many in zip((single, cold), batch, strict=True):
+        assert many.converged == one.converged
+        assert many.newton_iterations == one.newton_iterations
+        assert np.array_equal(many.displacement, one.displacement)
+
+
+@pytest.mark.parametrize(
+    "kwargs", [{"max_expansions": -1}, {"expand_after": 0}, {"max_expansions": 2.5}]
+)
 def test_bad_expansion_options_are_refused(kwargs):
     with pytest.raises(ValueError, match="max_expansions, expand_after"):
         SolverOptions(**kwargs)

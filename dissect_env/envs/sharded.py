@@ -163,7 +163,8 @@ def _worker(conn, num_envs: int, kwargs: dict, central: bool, spawned: float) ->
             venv._slots = _RemoteSlots(conn, num_envs)
         # Where a shard's start-up time goes (the pool's share is in venv.pool_seconds).
         timing = {
-            # The interpreter's start, the imports (torch, Warp, the env) and the arguments.
+            # The interpreter's start, the imports (torch, Warp, the env) and the arguments
+            # (two wall-clock readings of one machine: fine for a start-up figure).
             "spawn": entered - spawned,
             "build": time.perf_counter() - start,
         }
@@ -250,7 +251,7 @@ class ShardedRetractionVectorEnv(VectorEnv):
         num_envs, shards = int(num_envs), int(shards)
         self._closed_workers = True
         self._broken: str | None = None
-        self.pool_seconds = 0.0  # meshing the pool here, when given as an int
+        self.pool_mesh_seconds = 0.0  # meshing the pool here, when given as an int
         own = set(inspect.signature(TissueRetractionVectorEnv.__init__).parameters)
         overrides = {k: v for k, v in kwargs.items() if k not in own}
         config = make_config(kwargs.get("config"), **overrides)  # checked here, before spawning
@@ -264,7 +265,7 @@ class ShardedRetractionVectorEnv(VectorEnv):
                 )
             start = time.perf_counter()
             tissue_pool = TissuePool(int(tissue_pool), seed, config.tissue_config, workers)
-            self.pool_seconds = time.perf_counter() - start
+            self.pool_mesh_seconds = time.perf_counter() - start
         if tissue_pool is not None:
             kwargs["tissue_pool"] = tissue_pool
         self.slots: SlotSolver | None = None

@@ -156,8 +156,8 @@ class SolverOptions:
             sub-envs x 50 steps, the scripted policy, direct solver) 16 solves failed that
             way and a step's largest Newton count averaged 19.0; with 3 doublings none failed
             and it averaged 8.2 (`examples/results/solver-2026-12-20/`).
-        expand_after: a load step counts as crawling, and may expand, once its residual has
-            not halved for this many iterations.
+        expand_after: a load step counts as crawling, and may expand, once this many of its
+            iterations (the current one included) have passed since its residual last halved.
     """
 
     rtol: float = 1e-4
@@ -199,7 +199,11 @@ class SolverOptions:
             raise ValueError(
                 "max_iterations, max_step_iterations, stall_iterations: expected positive integers"
             )
-        if self.max_expansions < 0 or self.expand_after < 1:
+        ints = [
+            isinstance(v, int) and not isinstance(v, bool)
+            for v in (self.max_expansions, self.expand_after)
+        ]
+        if not all(ints) or self.max_expansions < 0 or self.expand_after < 1:
             raise ValueError(
                 f"max_expansions, expand_after: expected an integer >= 0 and one >= 1, got "
                 f"{self.max_expansions} and {self.expand_after}"
@@ -926,6 +930,8 @@ class Engine:
             # After a jump the state is far from balance: project the next tangent again.
             st.last_full = np.where(solving, accepted & (alpha >= 1.0) & ~jumping, st.last_full)
             # A shortened step means the model was poor: take a fresh tangent next time.
+            # (A doubled step keeps the factorization: forcing a fresh one after it made the
+            # crawling test case stall again with the direct solver.)
             st.need_factor |= accepted & (alpha < 1.0)
             if accepted.any():
                 self._set(self.active, accepted.astype(np.int32))
@@ -1202,9 +1208,11 @@ class Engine:
             if not pending.any():
                 break
             trial = np.where(pending, 2.0 * alpha, alpha)
-            dw, _, jmin = self._increments(pending, trial)
+            dw, dw_abs, jmin = self._increments(pending, trial)
             d_pi = dw - trial * f_dot_d
-            ok = np.isfinite(d_pi) & (d_pi < best)
+            # Lower by more than the energy's float32 rounding (as in the line search), so
+            # that a doubling is never taken on noise alone.
+            ok = np.isfinite(d_pi) & (d_pi < best - 1e-6 * dw_abs)
             if opt.prevent_inversion:
                 ok &= (jmin >= np.minimum(opt.min_jacobian, jmin_now)) | (jmin_now <= 0)
             good = pending & ok
