@@ -253,6 +253,10 @@ def test_pool_meshed_from_the_overridden_tissue_config(pool):
     venv = ShardedRetractionVectorEnv(2, 2, tissue_pool=1, tissue_config=tc, num_points=8)
     try:
         venv.reset(seed=0)
+        # The start-up figures: meshing here, and each shard's process start and build.
+        assert venv.pool_mesh_seconds > 0
+        assert len(venv.start_seconds) == 2
+        assert all(t["spawn"] > 0 and t["build"] > 0 for t in venv.start_seconds)
     finally:
         venv.close()
     with pytest.raises(ValueError, match="tissue_pool"):
