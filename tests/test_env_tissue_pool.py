@@ -80,3 +80,26 @@ def test_pool_must_match_the_env(pool):
     other = TissueConfig(radius=(0.024, 0.028), thickness=(0.006, 0.008))
     with pytest.raises(ValueError, match="tissue_pool"):
         PooledRetractionEnv(pool, tissue_config=other)
+
+
+def test_unprepared_pool_gives_the_same_episodes():
+    """prepare_pool=False (what the shards use) places and caches a flap at its first draw:
+    the same observations as a pool prepared up front, with only the drawn flaps placed."""
+    from dissect_env.envs.vector import TissueRetractionVectorEnv
+
+    runs = {}
+    for prepare in (True, False):
+        pool = TissuePool(4, seed=3)
+        venv = TissueRetractionVectorEnv(2, tissue_pool=pool, prepare_pool=prepare, num_points=8)
+        obs, info = venv.reset(seed=5)
+        acts = np.zeros((2, *venv.single_action_space.shape), dtype=np.float32)
+        acts[:, 2] = -1.0  # move down, jaws open: the tissues stay at rest
+        step_obs = venv.step(acts)[0]
+        runs[prepare] = (obs, info["young"], step_obs, len(pool._placed))
+        venv.close()
+    (a, ya, sa, placed_all), (b, yb, sb, placed_lazy) = runs[True], runs[False]
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k])
+        np.testing.assert_array_equal(sa[k], sb[k])
+    np.testing.assert_array_equal(ya, yb)
+    assert placed_all == 8 and placed_lazy <= 2

@@ -268,6 +268,9 @@ class ShardedRetractionVectorEnv(VectorEnv):
             self.pool_mesh_seconds = time.perf_counter() - start
         if tissue_pool is not None:
             kwargs["tissue_pool"] = tissue_pool
+            # Each shard draws few of the pool's flaps: it prepares them as it draws them
+            # (a 74-sub-env shard of a 256-flap pool: 9.9 s of its 10.0 s build otherwise).
+            kwargs.setdefault("prepare_pool", False)
         self.slots: SlotSolver | None = None
         if central_solve:
             # The shards sense on the CPU; the FEM of all of them runs here on config.device.

@@ -70,6 +70,10 @@ class TissueRetractionVectorEnv(VectorEnv):
         render_mode: None or "rgb_array" (a tuple of frames, one per sub-env).
         batch_sensing: compute the visibility, strain and surface distance of all sub-envs
             together (default; the same results as one sub-env at a time, which False does).
+        prepare_pool: place every pool flap and fill its caches (geodesics, FEM topology) now
+            (True, default: the resets then cost the same all along) or when a reset first
+            draws it (False: a faster start where few of the flaps will be drawn, as in a
+            shard of the sharded env; the episodes are the same).
     """
 
     def __init__(
@@ -83,6 +87,7 @@ class TissueRetractionVectorEnv(VectorEnv):
         tissue_pool_workers: int = 0,
         render_mode: str | None = None,
         batch_sensing: bool = True,
+        prepare_pool: bool = True,
         **overrides,
     ):
         if not (isinstance(num_envs, int) and num_envs >= 1):
@@ -115,7 +120,8 @@ class TissueRetractionVectorEnv(VectorEnv):
                 tissue_pool = TissuePool(
                     tissue_pool, tissue_pool_seed, first.config.tissue_config, tissue_pool_workers
                 )
-            tissue_pool.prepare(first.config.camera_azimuth)
+            if prepare_pool:
+                tissue_pool.prepare(first.config.camera_azimuth)
             self.pool_seconds = time.perf_counter() - start
         self.tissue_pool: TissuePool | None = tissue_pool
         for env in self.envs:
