@@ -82,6 +82,8 @@ from dissect_env.sim.rigid import pins_rigid_motions, rigid_start
 _CHUNK = 256
 # Residual norm below which float32 rounding decides, as a multiple of the estimated noise.
 _ROUNDING = 1.0
+# Each element's energy change carries float32 rounding of about this fraction of itself.
+_ENERGY_ROUNDING = 1e-6
 # A load step is given up after this many consecutive Newton steps that a tet at the det F
 # floor cut to at most this fraction of the Newton step.
 _CREEP_ITERATIONS = 3
@@ -155,7 +157,7 @@ class SolverOptions:
             residual stays flat near 1e-2, until the iteration cap. On the env's grasps (32
             sub-envs x 50 steps, the scripted policy, direct solver) 16 solves failed that
             way and a step's largest Newton count averaged 19.0; with 3 doublings none failed
-            and it averaged 8.2 (`examples/results/solver-2026-12-20/`).
+            and it averaged 7.5 (`examples/results/solver-2026-12-20/`).
         expand_after: a load step counts as crawling, and may expand, once this many of its
             iterations (the current one included) have passed since its residual last halved.
     """
@@ -1172,16 +1174,12 @@ class Engine:
             d_pi = dw - trial * f_dot_d
             ok = np.isfinite(d_pi)
             if opt.prevent_inversion:
-                # No tet may go below min_jacobian (nor below the current smallest det F if
-                # that is lower already); flatter tets are near inversion and float32 cannot
-                # tell the sign of their volume.
-                floor = np.minimum(opt.min_jacobian, jmin_now)
-                valid = (jmin >= floor) | (jmin_now <= 0)
+                valid = self._keeps_tets(jmin, jmin_now)
                 self.collapse_limited |= pending & ~valid
                 ok &= valid
-            # Each element's energy change carries float32 rounding of about 1e-6 of itself;
-            # below the sum of those the Armijo test is decided by noise, so it is granted.
-            noise = 1e-6 * dw_abs
+            # Below the energy's float32 rounding the Armijo test is decided by noise, so it
+            # is granted.
+            noise = _ENERGY_ROUNDING * dw_abs
             armijo = d_pi <= opt.armijo * trial * slope + noise
             ok &= jumping | armijo
             good = pending & ok
@@ -1195,6 +1193,13 @@ class Engine:
             grow = expand & (alpha == 1.0) & ~jumping
             alpha = self._expand(grow, alpha, change, f_dot_d, jmin_now)
         return alpha
+
+    def _keeps_tets(self, jmin: np.ndarray, jmin_now: np.ndarray) -> np.ndarray:
+        """Per tissue: whether a trial step leaves no tet below min_jacobian (nor below the
+        current smallest det F if that is lower already); flatter tets are near inversion and
+        float32 cannot tell the sign of their volume."""
+        floor = np.minimum(self.options.min_jacobian, jmin_now)
+        return (jmin >= floor) | (jmin_now <= 0)
 
     def _expand(self, mask, alpha, change, f_dot_d, jmin_now) -> np.ndarray:
         """Double the accepted full steps of `mask` while each doubling lowers the energy
@@ -1210,11 +1215,11 @@ class Engine:
             trial = np.where(pending, 2.0 * alpha, alpha)
             dw, dw_abs, jmin = self._increments(pending, trial)
             d_pi = dw - trial * f_dot_d
-            # Lower by more than the energy's float32 rounding (as in the line search), so
-            # that a doubling is never taken on noise alone.
-            ok = np.isfinite(d_pi) & (d_pi < best - 1e-6 * dw_abs)
+            # Lower by more than the energy's float32 rounding, so that a doubling is never
+            # taken on noise alone.
+            ok = np.isfinite(d_pi) & (d_pi < best - _ENERGY_ROUNDING * dw_abs)
             if opt.prevent_inversion:
-                ok &= (jmin >= np.minimum(opt.min_jacobian, jmin_now)) | (jmin_now <= 0)
+                ok &= self._keeps_tets(jmin, jmin_now)
             good = pending & ok
             alpha = np.where(good, trial, alpha)
             best = np.where(good, d_pi, best)
