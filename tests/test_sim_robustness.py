@@ -4,6 +4,7 @@ grasped flap whose Newton crawls along a soft mode."""
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -185,10 +186,10 @@ def test_warm_start_outside_the_log_barrier_domain_is_reported():
     assert res.newton_iterations == 0 and np.isfinite(res.displacement).all()
 
 
-def _crawling_grasp():
-    """A problem of the env (32 sub-envs, the scripted policy, pool seed 0) on which Newton
-    crawls: a grasped flap that folds, the residual flat near 2e-2 for 60 iterations."""
-    d = np.load(Path(__file__).parent / "data" / "crawling_grasp.npz")
+def _captured_grasp(name: str):
+    """A grasp problem of the env captured in tests/data/<name>.npz: mesh, material, supports
+    and the warm start."""
+    d = np.load(Path(__file__).parent / "data" / f"{name}.npz")
     mesh = TetMesh.from_arrays(d["nodes"], d["tets"])
     material = Material(
         float(d["young"]), float(d["poisson"]), float(d["density"]), str(d["model"])
@@ -199,6 +200,12 @@ def _crawling_grasp():
         prescribed_displacement=d["prescribed_displacement"],
     )
     return mesh, material, bcs, d["x0"]
+
+
+def _crawling_grasp():
+    """A problem of the env (32 sub-envs, the scripted policy, pool seed 0) on which Newton
+    crawls: a grasped flap that folds, the residual flat near 2e-2 for 60 iterations."""
+    return _captured_grasp("crawling_grasp")
 
 
 @pytest.mark.parametrize("linear_solver", ["direct", "cg"])
@@ -226,10 +233,32 @@ def test_longer_steps_end_a_crawl_along_a_soft_mode(linear_solver):
     assert np.isfinite(expanded.displacement).all()
 
 
+@pytest.mark.parametrize("linear_solver", ["direct", "cg"])
+def test_a_crawl_is_continued_rather_than_halved(linear_solver):
+    # A problem of the env at 1024 sub-envs (pool seed 0, the scripted policy): its full load
+    # step crawls to within 1e-5 J of its solution, but the stall rule (25 iterations without
+    # the residual halving) restarts it at half the load, again and again, up to the cap.
+    mesh, material, bcs, x0 = _captured_grasp("stalled_grasp")
+    from dissect_env.envs.base import SceneConfig
+
+    env_options = replace(SceneConfig().solver, linear_solver=linear_solver)
+    halving = StaticSolver(mesh, material, options=replace(env_options, stall_iterations=25))
+    stalled = halving.solve(bcs, x0=x0)
+    assert not stalled.converged and "stalled" in stalled.message
+    assert stalled.newton_iterations == env_options.max_iterations
+    solved = StaticSolver(mesh, material, options=env_options).solve(bcs, x0=x0)
+    assert solved.converged and solved.residual <= env_options.rtol
+    assert solved.newton_iterations <= 40
+    moved = solved.displacement[bcs.prescribed_nodes]
+    assert np.allclose(moved, bcs.prescribed_displacement, atol=1e-6)
+
+
 def test_env_solver_options_expand_crawling_steps():
     from dissect_env.envs.base import SceneConfig
 
     assert SceneConfig().solver.max_expansions == 3
+    # No load-step halving on a stall within the env's cap (see the test above).
+    assert SceneConfig().solver.stall_iterations >= SceneConfig().solver.max_iterations
     assert SolverOptions().max_expansions == 0  # the data pipeline's solves stay as they were
 
 

@@ -65,8 +65,12 @@ def _env_solver_options() -> SolverOptions:
     # converge only after 30-56 iterations: 22 failures in 744 scripted-policy solves against 8.)
     # A grasped flap that buckles or folds under the tool crawls along a soft mode: up to 3
     # doublings of a crawling Newton's full step (see SolverOptions.max_expansions) turned the
-    # 16 failed solves of 742 on the scripted policy's grasps into none.
-    return SolverOptions(rtol=1e-3, max_iterations=60, max_expansions=3)
+    # 16 failed solves of 742 on the scripted policy's grasps into none. With the doublings a
+    # crawl is better continued than restarted at half the load: at 1024 sub-envs the stall
+    # rule (halve after 25 iterations without the residual halving) threw away load steps
+    # that were 5e-6 J from their solution, and the 18 solves that failed still converged
+    # in 37 iterations (median) without it. So it never fires within the env's cap.
+    return SolverOptions(rtol=1e-3, max_iterations=60, max_expansions=3, stall_iterations=60)
 
 
 @dataclass(frozen=True)

@@ -102,7 +102,9 @@ class SolverOptions:
         max_step_iterations: Newton iterations allowed per load step before it is halved.
         stall_iterations: a load step is also halved when its residual has not fallen below
             half its best value for this many iterations (Newton crawls: large rotations
-            under a force need long steps, a crawl needs a smaller one).
+            under a force need long steps, a crawl needs a smaller one). The env, whose
+            solves double a crawling step (`max_expansions`), sets it to its cap instead: there
+            a halved load step threw away crawls that were nearly at their solution.
         load_steps: number of equal load steps to start with; None chooses from
             `max_step_displacement`.
         max_step_displacement: largest constrained-node move per initial load step (m).
