@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from dissect_env.envs.base import SceneConfig
 from dissect_env.sim import (
     BoundaryConditions,
     Material,
@@ -239,8 +240,6 @@ def test_a_crawl_is_continued_rather_than_halved(linear_solver):
     # step crawls to within 1e-5 J of its solution, but the stall rule (25 iterations without
     # the residual halving) restarts it at half the load, again and again, up to the cap.
     mesh, material, bcs, x0 = _captured_grasp("stalled_grasp")
-    from dissect_env.envs.base import SceneConfig
-
     env_options = replace(SceneConfig().solver, linear_solver=linear_solver)
     halving = StaticSolver(mesh, material, options=replace(env_options, stall_iterations=25))
     stalled = halving.solve(bcs, x0=x0)
@@ -254,8 +253,6 @@ def test_a_crawl_is_continued_rather_than_halved(linear_solver):
 
 
 def test_env_solver_options_expand_crawling_steps():
-    from dissect_env.envs.base import SceneConfig
-
     assert SceneConfig().solver.max_expansions == 3
     # No load-step halving on a stall within the env's cap (see the test above).
     assert SceneConfig().solver.stall_iterations >= SceneConfig().solver.max_iterations

@@ -68,8 +68,8 @@ def _env_solver_options() -> SolverOptions:
     # 16 failed solves of 742 on the scripted policy's grasps into none. With the doublings a
     # crawl is better continued than restarted at half the load: at 1024 sub-envs the stall
     # rule (halve after 25 iterations without the residual halving) threw away load steps
-    # that were 5e-6 J from their solution, and the 18 solves that failed still converged
-    # in 37 iterations (median) without it. So it never fires within the env's cap.
+    # that were within about 1e-5 J of their solution: of the 18 solves that failed with it,
+    # 16 converged alone without it (27-50 iterations). So it never fires within the env's cap.
     return SolverOptions(rtol=1e-3, max_iterations=60, max_expansions=3, stall_iterations=60)
 
 
