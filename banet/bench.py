@@ -23,7 +23,9 @@ def run_bench(
     seed: int = 0,
     random_weights: bool = False,
     threads: int | None = 2,
-) -> dict[str, float]:
+    precision: str = "auto",
+    symmetric: bool = False,
+) -> dict[str, float | str]:
     """Median seconds of: the whole prediction, voxelization, network (with copies), inverse."""
     import torch
 
@@ -42,7 +44,9 @@ def run_bench(
         torch.manual_seed(seed)
         weights = str(Path(tempfile.mkdtemp()) / "random.pt")
         save_weights(UNet(UNetConfig()), weights)
-    predictor = AttachmentPredictor.from_pretrained(weights, device=device)
+    predictor = AttachmentPredictor.from_pretrained(
+        weights, device=device, precision=precision, symmetric=symmetric
+    )
     rng = np.random.default_rng(seed)
     mesh = generate_tissue(rng=rng)
     visible = sample_region(mesh, 0.4, rng, bounds=VISIBLE_BOUNDS)
@@ -63,15 +67,17 @@ def run_bench(
             for name, dt in zip(times, (t1 - t0, t2 - t1, t3 - t2, t4 - t3), strict=True):
                 times[name].append(dt)
     return {name: statistics.median(v) for name, v in times.items()} | {
+        "dtype": str(predictor.net.dtype).removeprefix("torch.")
+        + (", 8 symmetric passes" if symmetric else ""),
         "nodes": float(mesh.num_nodes),
         "tets": float(mesh.num_tets),
     }
 
 
-def format_bench(result: dict[str, float], device: str) -> str:
+def format_bench(result: dict[str, float | str], device: str) -> str:
     return (
         f"banet bench on {device}: tissue of {result['nodes']:.0f} nodes / "
-        f"{result['tets']:.0f} tets, median of the timed runs\n"
+        f"{result['tets']:.0f} tets, network in {result['dtype']}, median of the timed runs\n"
         f"  whole prediction   {result['total'] * 1e3:7.1f} ms  (paper: 43.9 ms on a GeForce "
         f"2080 Ti)\n"
         f"  voxelization       {result['voxelize'] * 1e3:7.1f} ms\n"

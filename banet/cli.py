@@ -290,11 +290,18 @@ def _run_inspect(args: argparse.Namespace) -> int:
     return 0
 
 
+PRECISIONS = ("auto", "fp32", "bf16", "fp16")
+_PRECISION_HELP = "network precision: auto (fp32 on CPU, fp16 on CUDA), fp32, bf16 or fp16 (CUDA)"
+_SYMMETRIC_HELP = "average the network over the grid's 8 mirror/swap symmetries (8x its time)"
+
+
 def _add_evaluate(p: argparse.ArgumentParser) -> None:
     p.add_argument("--test", required=True, help="test dataset (from another seed than training)")
     p.add_argument("--weights", default=None, help="weights or checkpoint (default: shipped)")
     p.add_argument("--out", default="eval", help="directory for table1.md, samples.csv, fig4.png")
     p.add_argument("--device", choices=("cpu", "cuda"), default="cpu", help="network device")
+    p.add_argument("--precision", choices=PRECISIONS, default="auto", help=_PRECISION_HELP)
+    p.add_argument("--symmetric", action="store_true", help=_SYMMETRIC_HELP)
     p.add_argument("--workers", type=int, default=1, help="processes for the re-simulations")
     p.add_argument("--limit", type=int, default=None, help="evaluate only the first N samples")
     p.add_argument("--figure-samples", type=int, default=3, help="columns of fig4.png (0: none)")
@@ -308,6 +315,8 @@ def _run_evaluate(args: argparse.Namespace) -> int:
         args.test,
         args.weights,
         device=args.device,
+        precision=args.precision,
+        symmetric=args.symmetric,
         workers=args.workers,
         limit=args.limit,
         progress=not args.no_progress,
@@ -320,7 +329,9 @@ def _run_evaluate(args: argparse.Namespace) -> int:
         from banet.figures import draw_fig4
         from banet.predict import AttachmentPredictor
 
-        predictor = AttachmentPredictor.from_pretrained(args.weights, device=args.device)
+        predictor = AttachmentPredictor.from_pretrained(
+            args.weights, device=args.device, precision=args.precision, symmetric=args.symmetric
+        )
         picks = list(range(min(args.figure_samples, len(scores))))
         print(f"wrote {draw_fig4(args.test, predictor, picks, Path(args.out) / 'fig4.png')}")
     return 0
@@ -334,6 +345,8 @@ def _add_bench(p: argparse.ArgumentParser) -> None:
         help="time an untrained default network (when no weights are shipped)",
     )
     p.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
+    p.add_argument("--precision", choices=PRECISIONS, default="auto", help=_PRECISION_HELP)
+    p.add_argument("--symmetric", action="store_true", help=_SYMMETRIC_HELP)
     p.add_argument("--repeats", type=int, default=50, help="timed predictions (default 50)")
     p.add_argument("--threads", type=int, default=2, help="CPU threads for torch (default 2)")
 
@@ -347,6 +360,8 @@ def _run_bench(args: argparse.Namespace) -> int:
         args.repeats,
         random_weights=args.random_weights,
         threads=args.threads,
+        precision=args.precision,
+        symmetric=args.symmetric,
     )
     print(format_bench(result, args.device))
     return 0

@@ -126,14 +126,19 @@ def evaluate(
     workers: int = 1,
     limit: int | None = None,
     threshold: float = 0.5,
+    precision: str = "auto",
     progress: bool = True,
+    symmetric: bool = False,
 ) -> list[SampleScores]:
-    """Scores of every test sample (the first `limit` if given)."""
+    """Scores of every test sample (the first `limit` if given); `precision` and `symmetric`
+    as in `AttachmentPredictor.from_pretrained`."""
     from tqdm import tqdm
 
     from banet.predict import AttachmentPredictor
 
-    predictor = AttachmentPredictor.from_pretrained(weights, device=device)
+    predictor = AttachmentPredictor.from_pretrained(
+        weights, device=device, precision=precision, symmetric=symmetric
+    )
     ds = open_dataset(test_dir)
     n = len(ds) if limit is None else min(limit, len(ds))
     if n < 1:

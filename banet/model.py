@@ -268,12 +268,17 @@ _PRECISIONS = {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.floa
 
 
 def resolve_precision(precision: str, device: str | torch.device) -> torch.dtype:
-    """ "auto" -> bf16 on a CPU with native bf16 (else fp32), fp16 on CUDA; or the named one."""
+    """ "auto" -> fp32 on CPU, fp16 on CUDA; or the named one.
+
+    Not bf16 on CPU by default, although a CPU with AMX runs it faster (`banet bench`: network
+    38.6 against 66.1 ms on 2 cores): with BatchNorm folded into the convolutions, bf16's 8-bit
+    mantissa moved one trained checkpoint's median test DSC from 0.750 (fp32) to 0.706 and its
+    TPR from 76 % to 71 % (another lost 0.002); fp16 (11 bits, emulated on the CPU) stayed
+    within 0.003 of fp32. fp32 meets the 250 ms CPU budget (84.7 ms for a whole prediction).
+    """
     dev = _check_device(device)
     if precision == "auto":
-        if dev.type == "cuda":
-            return torch.float16
-        return torch.bfloat16 if cpu_has_fast_bf16() else torch.float32
+        return torch.float16 if dev.type == "cuda" else torch.float32
     if precision not in _PRECISIONS:
         raise ValueError(
             f"precision must be 'auto' or one of {list(_PRECISIONS)}, got {precision!r}"
@@ -307,8 +312,8 @@ def optimize_for_inference(
 ) -> InferenceUNet:
     """A copy of ``model`` for prediction on ``device``; ``model`` itself is left untouched.
 
-    precision: "auto" (bf16 on a CPU with native bf16, else fp32; fp16 on CUDA), "fp32",
-    "bf16" or "fp16" (CUDA only). The result maps float32 (B, C, D, D, D) input on ``device``
+    precision: "auto" (fp32 on CPU, fp16 on CUDA; see `resolve_precision`), "fp32", "bf16"
+    or "fp16" (CUDA only). The result maps float32 (B, C, D, D, D) input on ``device``
     to float32 logits; use it under `torch.inference_mode()`.
     """
     dev = _check_device(device)

@@ -4,7 +4,8 @@
 checkpoint), and `predict` runs the whole chain the paper times: voxelization on the grid
 placed by `GridSpec`'s rule, host-to-device copy, the UNet, and the inverse map from the grid
 back to the rest nodes (trilinear). The per-node probabilities become boundary conditions with
-`attached_nodes` (threshold) or as weights.
+`attached_nodes` (threshold) or as weights. ``symmetric=True`` averages the network over the
+grid's 8 symmetries (`banet.symmetry`): more accurate, 8 times the network's time.
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ import torch
 
 from banet.grid import GridSpec
 from banet.model import load_weights, optimize_for_inference
+from banet.symmetry import symmetric_logits
 from banet.voxelize import grid_to_nodes, voxelize
 from dissect_env.tissue.mesh import TetMesh
 
@@ -75,17 +77,27 @@ class AttachmentPredictor:
         device: str = "cpu",
         precision: str = "auto",
         card: dict | None = None,
+        symmetric: bool = False,
     ):
         self.device = torch.device(device)
         self.grid = grid
         self.card = card or {}
+        self.symmetric = bool(symmetric)
         self.net = optimize_for_inference(model, self.device, precision=precision)
 
     @classmethod
     def from_pretrained(
-        cls, path: str | os.PathLike | None = None, device: str = "cpu", precision: str = "auto"
+        cls,
+        path: str | os.PathLike | None = None,
+        device: str = "cpu",
+        precision: str = "auto",
+        symmetric: bool = False,
     ) -> AttachmentPredictor:
-        """Load the shipped model (``path=None``) or a weights file / training checkpoint."""
+        """Load the shipped model (``path=None``) or a weights file / training checkpoint.
+
+        precision: see `banet.model.resolve_precision`; symmetric: average over the grid's
+        8 symmetries (8 network passes).
+        """
         if device not in ("cpu", "cuda") and not str(device).startswith("cuda:"):
             raise ValueError(f"device: expected 'cpu' or 'cuda', got {device!r}")
         if str(device).startswith("cuda") and not torch.cuda.is_available():
@@ -106,12 +118,13 @@ class AttachmentPredictor:
         grid = GridSpec.from_dict(card["grid"]) if "grid" in card else GridSpec()
         if grid.resolution % (2 ** (len(model.config.widths) - 1)):
             raise ValueError(f"path: grid resolution {grid.resolution} does not suit the model")
-        return cls(model, grid, device, precision, card or extra)
+        return cls(model, grid, device, precision, card or extra, symmetric)
 
     def _network(self, grids: np.ndarray) -> np.ndarray:
         x = torch.from_numpy(np.ascontiguousarray(grids, dtype=np.float32))
         with torch.inference_mode():
-            logits = self.net(x.to(self.device, non_blocking=True))
+            x = x.to(self.device, non_blocking=True)
+            logits = symmetric_logits(self.net, x) if self.symmetric else self.net(x)
             return torch.sigmoid(logits.float())[:, 0].cpu().numpy()
 
     def predict(

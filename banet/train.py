@@ -5,7 +5,8 @@ precision (on CUDA bf16 where supported, else fp16 with a GradScaler; bf16 on re
 validation DSC and TPR each epoch, a checkpoint every epoch (model, optimizer, scheduler,
 scaler, epoch, config, history), written atomically, from which ``resume=True`` continues
 exactly where the run stopped. ``correspondence_noise`` perturbs the training inputs the way a
-registered correspondence would (`banet.augment`).
+registered correspondence would (`banet.augment`); ``symmetries`` mirrors and turns them
+(`banet.symmetry`).
 
 Files in ``out_dir``: ``last.pt`` and ``last.optim-<epoch>.pt`` (the checkpoint, every epoch;
 the optimizer state in a file of its own keeps each under 16 MiB for the default model),
@@ -40,6 +41,7 @@ from banet.augment import CorrespondenceNoise, NoiseConfig
 from banet.losses import DiceBCELoss
 from banet.metrics import dice_from_counts, summarize, tpr_from_counts
 from banet.model import UNet, UNetConfig, load_weights, save_weights
+from banet.symmetry import random_symmetry
 from dissect_env.fileio import atomic_write_bytes, atomic_write_text
 
 __all__ = ["CHECKPOINT_FORMAT", "HELP", "LOG_COLUMNS", "TrainConfig", "Trainer"]
@@ -106,6 +108,8 @@ class TrainConfig:
     """Largest mean correspondence error (m) added to training inputs (`banet.augment`); 0: none."""
     noise_share: float = 0.5
     """Share of the training items that get correspondence noise."""
+    symmetries: bool = False
+    """Put each training item under a random one of the grid's 8 symmetries (`banet.symmetry`)."""
 
     def __post_init__(self) -> None:
         if isinstance(self.model, dict):
@@ -177,6 +181,9 @@ HELP = {
     "visible displacement of training inputs, which are splatted again (banet.augment), so that "
     "the network tolerates registered correspondences (a few mm); 0: exact inputs",
     "noise_share": "share of the training items that get correspondence noise",
+    "symmetries": "augment: each training item mirrored in x and/or y and/or with x and y "
+    "swapped, at random (8 equally likely; gravity and the attachments' side keep their "
+    "direction, banet.symmetry), on the device after loading",
 }
 
 
@@ -328,6 +335,10 @@ class Trainer:
     def train_step(self, batch: dict) -> dict[str, float]:
         """One optimizer step on ``batch``; returns the loss parts (floats)."""
         x, y = self._to_device(batch)
+        if self.config.symmetries:
+            x, y = random_symmetry(x, y)
+            if self.config.channels_last:
+                x = x.contiguous(memory_format=torch.channels_last_3d)
         self.optimizer.zero_grad(set_to_none=True)
         with self._autocast():
             logits = self.net(x)

@@ -69,3 +69,35 @@ def test_bad_inputs(tmp_path, predictor, view):
     (tmp_path / "banet_default.json").write_text('{"sha256": "0"}')
     with pytest.raises(ValueError, match="checksum"):
         _verify_shipped(tmp_path / "w.pt")
+
+
+def test_auto_precision_is_float32_on_cpu(tmp_path):
+    path = tmp_path / "w.pt"
+    save_weights(UNet(UNetConfig(widths=(4, 8, 8, 8, 8))), path)
+    assert AttachmentPredictor.from_pretrained(path).net.dtype == torch.float32
+    assert AttachmentPredictor.from_pretrained(path, precision="bf16").net.dtype == torch.bfloat16
+
+
+def test_symmetric_prediction_is_the_mean_over_the_mirrored_views(tmp_path, view):
+    from banet.symmetry import SYMMETRIES, invert_field, transform_input
+
+    torch.manual_seed(1)
+    path = tmp_path / "w.pt"
+    save_weights(UNet(UNetConfig(widths=(4, 8, 8, 8, 8))), path)
+    plain = AttachmentPredictor.from_pretrained(path, precision="fp32")
+    sym = AttachmentPredictor.from_pretrained(path, precision="fp32", symmetric=True)
+    mesh, visible, disp = view
+    grid = plain.predict(mesh, visible, disp).grid
+    from banet.voxelize import voxelize
+
+    x = torch.from_numpy(voxelize(mesh, disp, visible, plain.grid))[None]
+    with torch.inference_mode():
+        views = [
+            torch.sigmoid(invert_field(plain.net(transform_input(x, g)), g)) for g in SYMMETRIES
+        ]
+    want = torch.stack(views).mean(0)[0, 0].numpy()
+    got = sym.predict(mesh, visible, disp).grid
+    assert np.allclose(got, want, atol=1e-5)
+    assert np.allclose(views[0][0, 0].numpy(), grid, atol=1e-6)
+    # An untrained net is not symmetric (its outputs differ by about 2e-4 here): not vacuous.
+    assert np.abs(got - grid).max() > 5e-5

@@ -260,3 +260,41 @@ def test_init_weights_warm_starts_a_new_schedule(tmp_path):
             val,
             tmp_path / "d",
         )
+
+
+def test_symmetries_train_on_transformed_items_and_resume_exactly(tmp_path):
+    from banet.symmetry import SYMMETRIES, transform_field, transform_input
+
+    train, val = SyntheticBlobs(16, 16, seed=0), SyntheticBlobs(8, 16, seed=1)
+    cfg = _config(epochs=2, symmetries=True)
+    trainer = Trainer(cfg, train, val, tmp_path / "step", progress=False)
+    seen, labels = [], []
+    trainer.model.register_forward_pre_hook(lambda m, a: seen.append(a[0].detach().clone()))
+    terms = trainer.loss_fn.terms
+    trainer.loss_fn.terms = lambda logits, y: labels.append(y.clone()) or terms(logits, y)
+    batch = {k: torch.stack([train[i][k] for i in range(8)]) for k in ("input", "label")}
+    torch.manual_seed(5)
+    trainer.train_step(batch)
+    torch.manual_seed(5)
+    codes = torch.randint(0, len(SYMMETRIES), (8,)).tolist()
+    assert len(set(codes)) > 1
+    x = batch["input"].float()
+    want = torch.cat([transform_input(x[i : i + 1], SYMMETRIES[c]) for i, c in enumerate(codes)])
+    assert torch.equal(seen[0], want)
+    assert not torch.equal(seen[0], x)
+    # The loss saw the labels moved the same way.
+    y = batch["label"].float()
+    ys = torch.cat([transform_field(y[i : i + 1], SYMMETRIES[c]) for i, c in enumerate(codes)])
+    assert torch.equal(labels[0], ys) and not torch.equal(ys, y)
+
+    full = Trainer(cfg, train, val, tmp_path / "full", progress=False)
+    full.fit()
+    with pytest.raises(_Stop):
+        _StopAfter(cfg, train, val, tmp_path / "cut", progress=False).fit()
+    resumed = Trainer(cfg, train, val, tmp_path / "cut", resume=True, progress=False)
+    resumed.fit()
+    for k, v in full.model.state_dict().items():
+        assert torch.equal(v, resumed.model.state_dict()[k]), k
+    plain = Trainer(_config(epochs=2), train, val, tmp_path / "plain", progress=False)
+    plain.fit()
+    assert not torch.equal(plain.model.head.weight, full.model.head.weight)

@@ -20,11 +20,14 @@ import torch
 from banet.data import open_dataset, split_positions
 from banet.losses import dice_bce_loss
 from banet.model import UNet, UNetConfig
+from banet.symmetry import random_symmetry
 
 
-def step_seconds(batch: int, device: str, repeats: int = 12, warmup: int = 4) -> float:
+def step_seconds(
+    batch: int, device: str, repeats: int = 12, warmup: int = 4, symmetries: bool = False
+) -> float:
     """Median wall time of one training step of the default model as `banet train` runs it
-    (bf16 autocast and channels-last on CUDA)."""
+    (bf16 autocast and channels-last on CUDA; with `symmetries`, `banet train --symmetries`)."""
     torch.backends.cudnn.benchmark = True
     sync = torch.cuda.synchronize if device == "cuda" else lambda: None
     cfg = UNetConfig()
@@ -37,9 +40,11 @@ def step_seconds(batch: int, device: str, repeats: int = 12, warmup: int = 4) ->
     for i in range(warmup + repeats):
         sync()
         t = time.perf_counter()
+        xs, ys = random_symmetry(x, y) if symmetries else (x, y)
+        xs = xs.contiguous(memory_format=fmt)
         opt.zero_grad(set_to_none=True)
         with torch.autocast(device, dtype=torch.bfloat16, enabled=device == "cuda"):
-            loss = dice_bce_loss(model(x), y)
+            loss = dice_bce_loss(model(xs), ys)
         loss.backward()
         opt.step()
         sync()
@@ -60,10 +65,11 @@ def main() -> int:
     p.add_argument("--safety", type=float, default=0.85, help="share of the time to plan for")
     p.add_argument("--min-epochs", type=int, default=5)
     p.add_argument("--max-epochs", type=int, default=120)
+    p.add_argument("--symmetries", action="store_true", help="time `banet train --symmetries`")
     args = p.parse_args()
     n = len(open_dataset(args.train))
     n_train, n_val = (len(split_positions(n, s)) for s in ("train", "val"))
-    step = step_seconds(args.batch, args.device, args.repeats, args.warmup)
+    step = step_seconds(args.batch, args.device, args.repeats, args.warmup, args.symmetries)
     epoch = (math.ceil(n_train / args.batch) + math.ceil(n_val / args.batch) / 3) * step + 1.0
     budget = args.deadline - time.time() - args.startup
     epochs = max(args.min_epochs, min(args.max_epochs, int(args.safety * budget / epoch)))
