@@ -9,9 +9,9 @@ input's displacement channels (1-3 = x, y, z) they also negate or swap the compo
 augment training (`random_symmetry`) and to average predictions over the group
 (`symmetric_logits`).
 
-A flip maps cell ``i`` to ``R - 1 - i`` while the grid centres the tissue's box on cell
-``R // 2``, so a mirrored tissue sits one voxel off centre: input and label move together, a
-translation of the tissue in the grid that the convolutions do not care about.
+The grid centres the tissue's box on cell ``R // 2`` (`banet.grid`), so the mirror that maps
+a tissue to its mirror image *as the grid would place it* sends cell ``i`` to ``(R - i) mod R``:
+a flip followed by a roll of one cell. Cell 0, free space by the grid's margin, maps to itself.
 """
 
 from __future__ import annotations
@@ -55,21 +55,24 @@ def _check_spatial(t: torch.Tensor, name: str) -> None:
         raise ValueError(f"{name} must end in (X, Y, Z) with X == Y, got shape {tuple(t.shape)}")
 
 
+def _mirror(field: torch.Tensor, g: Symmetry) -> torch.Tensor:
+    """Cell i -> (R - i) mod R along each mirrored axis (an involution)."""
+    dims = [d for d, on in ((_X, g.mirror_x), (_Y, g.mirror_y)) if on]
+    if not dims:
+        return field
+    return field.flip(dims).roll([1] * len(dims), dims)
+
+
 def transform_field(field: torch.Tensor, g: Symmetry) -> torch.Tensor:
     """A scalar field ``(..., X, Y, Z)`` (labels, logits, the SDF) under `g`."""
     _check_spatial(field, "field")
-    if g.swap:
-        field = field.transpose(_X, _Y)
-    dims = [d for d, on in ((_X, g.mirror_x), (_Y, g.mirror_y)) if on]
-    return field.flip(dims) if dims else field
+    return _mirror(field.transpose(_X, _Y) if g.swap else field, g)
 
 
 def invert_field(field: torch.Tensor, g: Symmetry) -> torch.Tensor:
-    """Undo `transform_field` (mirrors first, then the swap)."""
+    """Undo `transform_field` (the mirrors first, then the swap)."""
     _check_spatial(field, "field")
-    dims = [d for d, on in ((_X, g.mirror_x), (_Y, g.mirror_y)) if on]
-    if dims:
-        field = field.flip(dims)
+    field = _mirror(field, g)
     return field.transpose(_X, _Y) if g.swap else field
 
 
@@ -81,9 +84,10 @@ def transform_input(x: torch.Tensor, g: Symmetry) -> torch.Tensor:
     out = transform_field(x, g)
     if g.swap:
         out = out[:, [0, 2, 1, 3]]
-    signs = [1.0, -1.0 if g.mirror_x else 1.0, -1.0 if g.mirror_y else 1.0, 1.0]
-    if signs != [1.0] * 4:
-        out = out * torch.tensor(signs, dtype=out.dtype, device=out.device).view(1, 4, 1, 1, 1)
+    if g.mirror_x or g.mirror_y:  # `_mirror` made a copy: negate in place, no host copy
+        for channel, on in ((1, g.mirror_x), (2, g.mirror_y)):
+            if on:
+                out[:, channel].neg_()
     return out
 
 
@@ -91,16 +95,18 @@ def random_symmetry(
     x: torch.Tensor, y: torch.Tensor, generator: torch.Generator | None = None
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Inputs ``(B, 4, X, Y, Z)`` and labels ``(B, ..., X, Y, Z)``, each item under an element
-    drawn uniformly from the group (from `generator`, else torch's global generator)."""
+    drawn uniformly from the group (from `generator`, a CPU generator, else torch's global one).
+    The items that drew the same element are transformed together (at most 8 calls)."""
     if y.shape[0] != x.shape[0]:
         raise ValueError(f"x and y must hold the same items, got {x.shape[0]} and {y.shape[0]}")
     codes = torch.randint(0, len(SYMMETRIES), (x.shape[0],), generator=generator)
-    xs, ys = [], []
-    for i, c in enumerate(codes.tolist()):
+    xs, ys = torch.empty_like(x), torch.empty_like(y)
+    for c in codes.unique().tolist():
+        idx = (codes == c).nonzero().flatten().to(x.device)
         g = SYMMETRIES[c]
-        xs.append(transform_input(x[i : i + 1], g))
-        ys.append(transform_field(y[i : i + 1], g))
-    return torch.cat(xs), torch.cat(ys)
+        xs[idx] = transform_input(x[idx], g)
+        ys[idx] = transform_field(y[idx], g)
+    return xs, ys
 
 
 def symmetric_logits(net, x: torch.Tensor) -> torch.Tensor:

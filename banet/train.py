@@ -215,8 +215,11 @@ class _Preloaded:
             yield {"input": self.x[ix], "label": self.y[ix], "index": ix}
 
 
-def _epoch_seed(seed: int, epoch: int) -> int:
-    return int(np.random.SeedSequence([seed, epoch]).generate_state(1, np.uint64)[0] >> 1)
+def _epoch_seed(seed: int, epoch: int, stream: int = 0) -> int:
+    """Seed of one epoch's random stream: 0 torch's global generator and the shuffle, 1 the
+    symmetries (a stream of its own, so that an item's symmetry does not follow its place)."""
+    entropy = [seed, epoch] if stream == 0 else [seed, epoch, stream]
+    return int(np.random.SeedSequence(entropy).generate_state(1, np.uint64)[0] >> 1)
 
 
 class Trainer:
@@ -272,6 +275,8 @@ class Trainer:
         self.steps_per_epoch = math.ceil(len(train_set) / config.batch_size)
         self.scheduler = self.build_scheduler(self.optimizer, self.steps_per_epoch)
         self.scaler = torch.amp.GradScaler("cuda", enabled=self.amp_dtype == torch.float16)
+        # Draws the training items' symmetries (`TrainConfig.symmetries`); reseeded every epoch.
+        self.symmetry_generator = torch.Generator().manual_seed(_epoch_seed(config.seed, 0, 1))
         self.epoch = 0  # completed epochs
         self.history: list[dict] = []
         self.best_dsc = -math.inf
@@ -336,7 +341,7 @@ class Trainer:
         """One optimizer step on ``batch``; returns the loss parts (floats)."""
         x, y = self._to_device(batch)
         if self.config.symmetries:
-            x, y = random_symmetry(x, y)
+            x, y = random_symmetry(x, y, self.symmetry_generator)
             if self.config.channels_last:
                 x = x.contiguous(memory_format=torch.channels_last_3d)
         self.optimizer.zero_grad(set_to_none=True)
@@ -427,6 +432,7 @@ class Trainer:
                 epoch = self.epoch + 1
                 seed = _epoch_seed(c.seed, epoch)
                 torch.manual_seed(seed)
+                self.symmetry_generator.manual_seed(_epoch_seed(c.seed, epoch, stream=1))
                 t0 = time.perf_counter()
                 self.net.train()
                 sums, n = {"loss": 0.0, "dice": 0.0, "bce": 0.0}, 0

@@ -71,7 +71,11 @@ def test_bad_inputs(tmp_path, predictor, view):
         _verify_shipped(tmp_path / "w.pt")
 
 
-def test_auto_precision_is_float32_on_cpu(tmp_path):
+def test_auto_precision_is_float32_on_cpu(tmp_path, monkeypatch):
+    import banet.model
+
+    # Even on a CPU with native bf16, which this one may not have (bf16 costs accuracy).
+    monkeypatch.setattr(banet.model, "cpu_has_fast_bf16", lambda: True)
     path = tmp_path / "w.pt"
     save_weights(UNet(UNetConfig(widths=(4, 8, 8, 8, 8))), path)
     assert AttachmentPredictor.from_pretrained(path).net.dtype == torch.float32

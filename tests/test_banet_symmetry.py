@@ -36,15 +36,14 @@ def _linear_part(g: Symmetry) -> np.ndarray:
     return np.diag([-1.0 if g.mirror_x else 1.0, -1.0 if g.mirror_y else 1.0, 1.0]) @ m
 
 
-def _aligned(new: np.ndarray, moved: np.ndarray, g: Symmetry) -> tuple[np.ndarray, np.ndarray]:
-    """Crop so that cell k of the voxelized transformed tissue meets cell k - 1 of the flipped
-    grid along each mirrored axis (a flip maps cell i to R - 1 - i, the grid centres the box on
-    cell R // 2: the mirrored tissue lands one cell further along)."""
-    a, b = [slice(None)] * new.ndim, [slice(None)] * new.ndim
+def _interior(a: np.ndarray, g: Symmetry) -> np.ndarray:
+    """`a` without cell 0 along each mirrored axis: the mirror keeps that free-space plane in
+    place, where voxelizing the mirrored tissue gives the far field of the other side."""
+    cut = [slice(None)] * a.ndim
     for axis, on in ((-3, g.mirror_x), (-2, g.mirror_y)):
         if on:
-            a[axis], b[axis] = slice(1, None), slice(None, -1)
-    return new[tuple(a)], moved[tuple(b)]
+            cut[axis] = slice(1, None)
+    return a[tuple(cut)]
 
 
 @pytest.mark.parametrize("g", SYMMETRIES[1:], ids=str)
@@ -57,11 +56,11 @@ def test_transforming_the_grid_equals_voxelizing_the_transformed_tissue(raw, g):
     expected = voxelize(mesh2, u @ m.T, raw["visible"])
     original = voxelize(TetMesh.from_arrays(raw["nodes"], raw["tets"]), u, raw["visible"])
     moved = transform_input(torch.from_numpy(original)[None], g)[0].numpy()
-    new, moved = _aligned(expected, moved, g)
+    new, moved = _interior(expected, g), _interior(moved, g)
     # Displacement channels and the SDF near the surface are exact up to the mirrored nodes'
     # rounding. Farther out the voxelizer's SDF is the distance to the closest point of the
     # nearest near-surface cell, an approximation whose distance-transform ties break one way:
-    # there the two agree in sign and to within a voxel (1.4 mm at most on this tissue).
+    # there the two agree in sign and to within a voxel.
     assert np.abs(new[1:] - moved[1:]).max() < 1e-7
     h = GridSpec().voxel_size
     near = np.abs(new[0]) < _EXACT_BAND_VOXELS * h
@@ -71,9 +70,8 @@ def test_transforming_the_grid_equals_voxelizing_the_transformed_tissue(raw, g):
     assert np.array_equal(np.sign(new[0]), np.sign(moved[0]))
     labels = label_grid(mesh2, raw["attached"])
     moved_labels = transform_field(torch.from_numpy(raw["label"][0]), g).numpy()
-    new_labels, moved_labels = _aligned(labels, moved_labels, g)
     assert moved_labels.sum() == raw["label"].sum() > 0
-    assert np.array_equal(new_labels, moved_labels)
+    assert np.array_equal(labels, moved_labels)
 
 
 @pytest.mark.parametrize("g", SYMMETRIES, ids=str)

@@ -273,10 +273,10 @@ def test_symmetries_train_on_transformed_items_and_resume_exactly(tmp_path):
     terms = trainer.loss_fn.terms
     trainer.loss_fn.terms = lambda logits, y: labels.append(y.clone()) or terms(logits, y)
     batch = {k: torch.stack([train[i][k] for i in range(8)]) for k in ("input", "label")}
-    torch.manual_seed(5)
+    trainer.symmetry_generator.manual_seed(5)
     trainer.train_step(batch)
-    torch.manual_seed(5)
-    codes = torch.randint(0, len(SYMMETRIES), (8,)).tolist()
+    codes = torch.randint(0, len(SYMMETRIES), (8,), generator=torch.Generator().manual_seed(5))
+    codes = codes.tolist()
     assert len(set(codes)) > 1
     x = batch["input"].float()
     want = torch.cat([transform_input(x[i : i + 1], SYMMETRIES[c]) for i, c in enumerate(codes)])
