@@ -67,7 +67,7 @@ def run_bench(
             for name, dt in zip(times, (t1 - t0, t2 - t1, t3 - t2, t4 - t3), strict=True):
                 times[name].append(dt)
     return {name: statistics.median(v) for name, v in times.items()} | {
-        "dtype": str(predictor.net.dtype).removeprefix("torch.")
+        "format": str(predictor.net.dtype).removeprefix("torch.")
         + (", 8 symmetric passes" if symmetric else ""),
         "nodes": float(mesh.num_nodes),
         "tets": float(mesh.num_tets),
@@ -77,7 +77,7 @@ def run_bench(
 def format_bench(result: dict[str, float | str], device: str) -> str:
     return (
         f"banet bench on {device}: tissue of {result['nodes']:.0f} nodes / "
-        f"{result['tets']:.0f} tets, network in {result['dtype']}, median of the timed runs\n"
+        f"{result['tets']:.0f} tets, network in {result['format']}, median of the timed runs\n"
         f"  whole prediction   {result['total'] * 1e3:7.1f} ms  (paper: 43.9 ms on a GeForce "
         f"2080 Ti)\n"
         f"  voxelization       {result['voxelize'] * 1e3:7.1f} ms\n"

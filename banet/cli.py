@@ -14,7 +14,7 @@ import sys
 from collections.abc import Callable
 from dataclasses import MISSING, fields
 
-from banet.model import UNetConfig
+from banet.model import PRECISIONS, UNetConfig
 from banet.train import HELP, TrainConfig
 
 __all__ = ["SUBCOMMANDS", "build_parser", "main"]
@@ -290,7 +290,6 @@ def _run_inspect(args: argparse.Namespace) -> int:
     return 0
 
 
-PRECISIONS = ("auto", "fp32", "bf16", "fp16")
 _PRECISION_HELP = "network precision: auto (fp32 on CPU, fp16 on CUDA), fp32, bf16 or fp16 (CUDA)"
 _SYMMETRIC_HELP = "average the network over the grid's 8 mirror/swap symmetries (8x its time)"
 

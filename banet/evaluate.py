@@ -127,8 +127,8 @@ def evaluate(
     limit: int | None = None,
     threshold: float = 0.5,
     precision: str = "auto",
-    progress: bool = True,
     symmetric: bool = False,
+    progress: bool = True,
 ) -> list[SampleScores]:
     """Scores of every test sample (the first `limit` if given); `precision` and `symmetric`
     as in `AttachmentPredictor.from_pretrained`."""

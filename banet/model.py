@@ -27,6 +27,7 @@ from torch.nn.utils.fusion import fuse_conv_bn_eval
 from dissect_env.fileio import atomic_write_bytes
 
 __all__ = [
+    "PRECISIONS",
     "InferenceUNet",
     "UNet",
     "UNetConfig",
@@ -265,6 +266,8 @@ def _check_device(device: str | torch.device) -> torch.device:
 
 
 _PRECISIONS = {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}
+PRECISIONS = ("auto", *_PRECISIONS)
+"""What `resolve_precision` accepts."""
 
 
 def resolve_precision(precision: str, device: str | torch.device) -> torch.dtype:

@@ -23,7 +23,7 @@ import torch
 
 from banet.grid import GridSpec
 from banet.model import load_weights, optimize_for_inference
-from banet.symmetry import symmetric_logits
+from banet.symmetry import symmetric_probabilities
 from banet.voxelize import grid_to_nodes, voxelize
 from dissect_env.tissue.mesh import TetMesh
 
@@ -124,8 +124,11 @@ class AttachmentPredictor:
         x = torch.from_numpy(np.ascontiguousarray(grids, dtype=np.float32))
         with torch.inference_mode():
             x = x.to(self.device, non_blocking=True)
-            logits = symmetric_logits(self.net, x) if self.symmetric else self.net(x)
-            return torch.sigmoid(logits.float())[:, 0].cpu().numpy()
+            if self.symmetric:
+                prob = symmetric_probabilities(self.net, x)
+            else:
+                prob = torch.sigmoid(self.net(x).float())
+            return prob[:, 0].cpu().numpy()
 
     def predict(
         self, mesh: TetMesh, visible_mask: np.ndarray, displacement: np.ndarray

@@ -7,7 +7,7 @@ symmetrically, and the materials are isotropic. These 8 transforms (the dihedral
 square) act on a grid ``(..., X, Y, Z)`` by flipping or transposing its x and y axes; on the
 input's displacement channels (1-3 = x, y, z) they also negate or swap the components. Used to
 augment training (`random_symmetry`) and to average predictions over the group
-(`symmetric_logits`).
+(`symmetric_probabilities`).
 
 The grid centres the tissue's box on cell ``R // 2`` (`banet.grid`), so the mirror that maps
 a tissue to its mirror image *as the grid would place it* sends cell ``i`` to ``(R - i) mod R``:
@@ -26,7 +26,7 @@ __all__ = [
     "Symmetry",
     "invert_field",
     "random_symmetry",
-    "symmetric_logits",
+    "symmetric_probabilities",
     "transform_field",
     "transform_input",
 ]
@@ -84,10 +84,9 @@ def transform_input(x: torch.Tensor, g: Symmetry) -> torch.Tensor:
     out = transform_field(x, g)
     if g.swap:
         out = out[:, [0, 2, 1, 3]]
-    if g.mirror_x or g.mirror_y:  # `_mirror` made a copy: negate in place, no host copy
-        for channel, on in ((1, g.mirror_x), (2, g.mirror_y)):
-            if on:
-                out[:, channel].neg_()
+    for channel, on in ((1, g.mirror_x), (2, g.mirror_y)):
+        if on:  # `_mirror` made a copy: negate in place, no host copy
+            out[:, channel].neg_()
     return out
 
 
@@ -109,15 +108,11 @@ def random_symmetry(
     return xs, ys
 
 
-def symmetric_logits(net, x: torch.Tensor) -> torch.Tensor:
-    """Logits of `net` on inputs ``(B, 4, X, Y, Z)`` averaged over the 8 symmetries.
-
-    The probabilities are averaged (each prediction mapped back to the original frame), and the
-    average returned as logits, so that thresholds and `torch.sigmoid` apply as to `net(x)`.
-    """
+def symmetric_probabilities(net, x: torch.Tensor) -> torch.Tensor:
+    """Float32 probabilities of `net` (a logit network) on inputs ``(B, 4, X, Y, Z)``: the mean
+    over the 8 symmetries, each prediction mapped back to the original frame."""
     prob = None
     for g in SYMMETRIES:
         p = torch.sigmoid(invert_field(net(transform_input(x, g)).float(), g))
         prob = p if prob is None else prob + p
-    prob = (prob / len(SYMMETRIES)).clamp(1e-7, 1 - 1e-7)
-    return torch.logit(prob)
+    return prob / len(SYMMETRIES)

@@ -105,3 +105,13 @@ def test_symmetric_prediction_is_the_mean_over_the_mirrored_views(tmp_path, view
     assert np.allclose(views[0][0, 0].numpy(), grid, atol=1e-6)
     # An untrained net is not symmetric (its outputs differ by about 2e-4 here): not vacuous.
     assert np.abs(got - grid).max() > 5e-5
+
+
+def test_cli_bench_prints_each_part_and_the_network_format(capsys):
+    from banet.cli import main
+
+    assert main(["bench", "--random-weights", "--repeats", "1", "--symmetric"]) == 0
+    out = capsys.readouterr().out
+    assert "network in float32, 8 symmetric passes" in out
+    for part in ("whole prediction", "voxelization", "network + copies", "grid -> nodes"):
+        assert part in out and " ms" in out.split(part)[1].splitlines()[0]

@@ -13,7 +13,7 @@ from banet.symmetry import (
     Symmetry,
     invert_field,
     random_symmetry,
-    symmetric_logits,
+    symmetric_probabilities,
     transform_field,
     transform_input,
 )
@@ -102,13 +102,13 @@ def test_random_symmetry_transforms_input_and_label_alike():
         assert torch.equal(xs[i, 0], ys[i, 0])  # the SDF channel moves with the label
 
 
-def test_symmetric_logits_of_an_invariant_network_are_its_own():
+def test_symmetric_probabilities_of_an_invariant_network_are_its_own():
     net = torch.nn.Conv3d(4, 1, 1)
     with torch.no_grad():
         net.weight.zero_()
         net.weight[0, 0] = 1.0  # reads only the SDF, which every symmetry just moves
     x = torch.randn(2, 4, 8, 8, 4)
-    assert torch.allclose(symmetric_logits(net, x), net(x), atol=1e-5)
+    assert torch.allclose(symmetric_probabilities(net, x), torch.sigmoid(net(x)), atol=1e-6)
 
 
 def test_bad_shapes_name_the_argument():
