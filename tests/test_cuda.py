@@ -71,6 +71,35 @@ def test_prediction_matches(tmp_path, tissue):
     np.testing.assert_allclose(probs[0], probs[1], atol=2e-3)
 
 
+def test_symmetric_prediction_matches(tmp_path, tissue):
+    mesh, attached = tissue
+    torch.manual_seed(1)
+    save_weights(UNet(UNetConfig()), tmp_path / "w.pt")
+    visible = mesh.surface_mask() & ~attached
+    disp = (np.where(visible[:, None], 0.01, 0.0) * np.array([[1.0, -0.5, 0.3]])).astype(np.float32)
+    probs = [
+        AttachmentPredictor.from_pretrained(
+            tmp_path / "w.pt", device=d, precision="fp32", symmetric=True
+        )
+        .predict(mesh, visible, disp)
+        .probabilities
+        for d in ("cpu", "cuda")
+    ]
+    np.testing.assert_allclose(probs[0], probs[1], atol=2e-3)
+
+
+def test_random_symmetry_on_cuda_matches_cpu():
+    from banet.symmetry import random_symmetry
+
+    x = torch.randn(32, 4, 16, 16, 8)
+    y = (torch.rand(32, 1, 16, 16, 8) > 0.7).float()
+    cpu = random_symmetry(x, y, torch.Generator().manual_seed(5))
+    gpu = random_symmetry(x.cuda(), y.cuda(), torch.Generator().manual_seed(5))
+    for a, b in zip(cpu, gpu, strict=True):
+        assert b.device.type == "cuda"
+        assert torch.equal(a, b.cpu())
+
+
 def _split(obs, infos, i):
     o = {k: v[i] for k, v in obs.items()}
     info = {k: v[i] for k, v in infos.items() if not k.startswith("_") and not isinstance(v, dict)}
