@@ -3,9 +3,9 @@
 The env is wrapped by `BANetObservation` (BA-Net's predicted attachments in the observation),
 SB3's PPO with `MultiInputPolicy` learns on a few copies of it (observations normalised by
 `VecNormalize`), the policy and the normalisation statistics are saved, a learning curve is
-drawn from the monitor files, and an evaluation on seeded episodes prints the success rate
-of the trained policy, of the scripted retraction policy (from the same BA-Net estimate, and
-from the ground truth as an oracle) and of random actions.
+drawn from the monitor files (PPO's losses go to `progress.csv`), and an evaluation on seeded
+episodes prints the success rate of the trained policy, of the scripted retraction policy
+(from the same BA-Net estimate, and from the ground truth as an oracle) and of random actions.
 
     python examples/train_ppo.py --timesteps 200000 --out runs/ppo       # needs shipped weights
     python examples/train_ppo.py --small --untrained --out /tmp/ppo       # CI smoke run
@@ -170,6 +170,11 @@ def main(argv: list[str] | None = None) -> None:
             verbose=0,
             device="cpu",
         )
+        # SB3's default logger would make an empty SB3-<date> folder in the system's temp dir;
+        # this one writes the losses beside the policy.
+        from stable_baselines3.common.logger import configure
+
+        model.set_logger(configure(str(out), ["csv"]))
         start = time.perf_counter()
         model.learn(total_timesteps=args.timesteps)
         train_seconds = time.perf_counter() - start

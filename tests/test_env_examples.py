@@ -19,7 +19,13 @@ def test_eval_scripted_prints_success_rates(run):
 
 def test_train_ppo_small_saves_policy_curve_and_evaluation(run, tmp_path):
     text = run("examples/train_ppo.py", "--small", "--untrained", "--out", str(tmp_path))
-    for name in ("ppo_policy.zip", "vecnormalize.pkl", "learning_curve.png", "evaluation.json"):
+    for name in (
+        "ppo_policy.zip",
+        "vecnormalize.pkl",
+        "learning_curve.png",
+        "evaluation.json",
+        "progress.csv",
+    ):
         assert (tmp_path / name).stat().st_size > 0, name
     rates = json.loads((tmp_path / "evaluation.json").read_text())
     assert set(rates) == {"ppo", "scripted", "prior", "oracle", "random"}

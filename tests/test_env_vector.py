@@ -87,8 +87,9 @@ def test_same_step_autoreset_reports_the_final_observation():
     assert infos["step"][0] == 0  # the new episode's reset info
 
 
-def test_sb3_adapter_trains_ppo():
+def test_sb3_adapter_trains_ppo(tmp_path):
     from stable_baselines3 import PPO
+    from stable_baselines3.common.logger import configure
 
     venv = SB3VecEnv(TissueRetractionVectorEnv(2, max_episode_steps=8, num_points=8))
     obs = venv.reset()
@@ -97,6 +98,7 @@ def test_sb3_adapter_trains_ppo():
     obs, rewards, dones, infos = venv.step_wait()
     assert rewards.shape == (2,) and len(infos) == 2 and "exposure" in infos[0]
     model = PPO("MultiInputPolicy", venv, n_steps=16, batch_size=16, n_epochs=1, seed=0)
+    model.set_logger(configure(str(tmp_path), []))  # not SB3's folder in the system temp dir
     model.learn(total_timesteps=32)
     assert model.num_timesteps >= 32
     ended = []
