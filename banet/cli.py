@@ -176,6 +176,70 @@ def _run_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_calibrate(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--weights", required=True, help="weights or checkpoint to recalibrate")
+    p.add_argument("--data", required=True, metavar="DIR", help="dataset made by `banet generate`")
+    p.add_argument(
+        "--split",
+        choices=("train", "val", "all"),
+        default="train",
+        help="which of its samples to read (default: train, the split the weights learned on)",
+    )
+    p.add_argument("--samples", type=int, default=512, help="items to average (default: 512)")
+    p.add_argument("--batch-size", type=int, default=32, help="items a batch (default: 32)")
+    p.add_argument(
+        "--dropout",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="dropout on while averaging, as in training (default; off lowered the validation "
+        "DSC of the 2026-12-20 checkpoints by 0.02)",
+    )
+    p.add_argument("--seed", type=int, default=0, help="items and dropout draws (default: 0)")
+    p.add_argument("--device", choices=("cpu", "cuda"), default="cpu", help="where to run")
+    p.add_argument("--out", required=True, metavar="FILE", help="recalibrated weights file")
+
+
+def _run_calibrate(args: argparse.Namespace) -> int:
+    import torch
+
+    from banet.calibrate import recalibrate_batchnorm
+    from banet.data import open_dataset
+    from banet.model import load_weights, save_weights
+
+    for name in ("samples", "batch_size"):
+        if getattr(args, name) < 1:
+            raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    if args.device == "cuda" and not torch.cuda.is_available():
+        raise ValueError("--device cuda: CUDA is not available")
+    ds = open_dataset(args.data, args.split)
+    n = min(args.samples, len(ds))
+    gen = torch.Generator().manual_seed(args.seed)
+    order = torch.randperm(len(ds), generator=gen)[:n].sort().values.tolist()
+    net, extra = load_weights(args.weights, device=args.device)
+    if net.config.in_channels != ds[0]["input"].shape[0]:
+        raise ValueError(
+            f"--data holds {ds[0]['input'].shape[0]}-channel inputs, the weights expect "
+            f"{net.config.in_channels}"
+        )
+    batches = (
+        torch.stack([ds[i]["input"] for i in order[k : k + args.batch_size]]).float()
+        for k in range(0, n, args.batch_size)
+    )
+    seen = recalibrate_batchnorm(net, batches, args.device, dropout=args.dropout, seed=args.seed)
+    extra["calibration"] = {
+        "weights": str(args.weights),
+        "data": str(args.data),
+        "split": args.split,
+        "samples": seen,
+        "batch_size": args.batch_size,
+        "dropout": args.dropout,
+        "seed": args.seed,
+    }
+    save_weights(net, args.out, extra=extra)
+    print(f"banet calibrate: BatchNorm statistics of {seen} {args.split} items; wrote {args.out}")
+    return 0
+
+
 def _add_generate(p: argparse.ArgumentParser) -> None:
     p.add_argument("--num-samples", type=int, required=True, help="samples to write")
     p.add_argument("--out", required=True, help="dataset directory (resumes if it exists)")
@@ -474,6 +538,11 @@ SUBCOMMANDS: dict[
         "median latency of one whole prediction (voxelize, copy, UNet, inverse map)",
         _add_bench,
         _run_bench,
+    ),
+    "calibrate": (
+        "average the BatchNorm statistics of trained weights over many training batches",
+        _add_calibrate,
+        _run_calibrate,
     ),
     "evaluate": (
         "Table I on a test set: DSC, TPR, AVE, MVE with Zero/All/Same baselines",

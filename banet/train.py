@@ -38,6 +38,7 @@ import torch
 from torch.utils.data import DataLoader, Dataset
 
 from banet.augment import CorrespondenceNoise, NoiseConfig
+from banet.calibrate import recalibrate_batchnorm
 from banet.losses import DiceBCELoss
 from banet.metrics import dice_from_counts, summarize, tpr_from_counts
 from banet.model import UNet, UNetConfig, load_weights, save_weights
@@ -110,6 +111,9 @@ class TrainConfig:
     """Share of the training items that get correspondence noise."""
     symmetries: bool = False
     """Put each training item under a random one of the grid's 8 symmetries (`banet.symmetry`)."""
+    calibrate_samples: int = 512
+    """Training items over which BatchNorm statistics are averaged before each validation
+    (`banet.calibrate`); 0: the running averages of training."""
 
     def __post_init__(self) -> None:
         if isinstance(self.model, dict):
@@ -128,6 +132,7 @@ class TrainConfig:
             "num_workers": self.num_workers >= 0,
             "correspondence_noise": 0 <= self.correspondence_noise < 0.05,
             "noise_share": 0 < self.noise_share <= 1,
+            "calibrate_samples": self.calibrate_samples >= 0,
         }
         for name, ok in checks.items():
             if not ok:
@@ -184,6 +189,11 @@ HELP = {
     "symmetries": "augment: each training item mirrored in x and/or y and/or with x and y "
     "swapped, at random (8 equally likely; gravity and the attachments' side keep their "
     "direction, banet.symmetry), on the device after loading",
+    "calibrate_samples": "before each validation, average the BatchNorm statistics over this "
+    "many training items (a fixed random subset, without noise or symmetries, dropout on; "
+    "banet.calibrate), so that validation, best.pt and the checkpoints use them instead of "
+    "the running averages of the epoch's last batches, which made the validation DSC of a "
+    "mid-run checkpoint 0.24 where its weights give 0.67; 0: off",
 }
 
 
@@ -217,7 +227,8 @@ class _Preloaded:
 
 def _epoch_seed(seed: int, epoch: int, stream: int = 0) -> int:
     """Seed of one epoch's random stream: 0 torch's global generator and the shuffle, 1 the
-    symmetries (a stream of its own, so that an item's symmetry does not follow its place)."""
+    symmetries (a stream of its own, so that an item's symmetry does not follow its place),
+    2 and 3 (epoch 0 only) the BatchNorm calibration's items and dropout."""
     entropy = [seed, epoch] if stream == 0 else [seed, epoch, stream]
     return int(np.random.SeedSequence(entropy).generate_state(1, np.uint64)[0] >> 1)
 
@@ -248,6 +259,7 @@ class Trainer:
         for name, ds in (("train_set", train_set), ("val_set", val_set)):
             self._check_dataset(name, ds, config.model)
         self.config = config
+        self.clean_train_set = train_set  # BatchNorm calibration reads the exact inputs
         if config.correspondence_noise > 0:
             noise = NoiseConfig(max_error=config.correspondence_noise, share=config.noise_share)
             train_set = CorrespondenceNoise(train_set, noise)
@@ -389,6 +401,19 @@ class Trainer:
             out[f"val_{name}_mean"] = s.mean
         return out
 
+    def calibrate(self) -> int:
+        """Re-estimate the BatchNorm statistics over `TrainConfig.calibrate_samples` training
+        items (always the same ones, drawn from the run's seed); returns the items read."""
+        c = self.config
+        ds = self.clean_train_set
+        n = min(c.calibrate_samples, len(ds))
+        gen = torch.Generator().manual_seed(_epoch_seed(c.seed, 0, stream=2))
+        order = torch.randperm(len(ds), generator=gen)[:n].sort().values.tolist()
+        batches = [order[i : i + c.batch_size] for i in range(0, n, c.batch_size)]
+        inputs = (self._to_device(b)[0] for b in self.make_loader(ds, batches))
+        seed = _epoch_seed(c.seed, 0, stream=3)
+        return recalibrate_batchnorm(self.model, inputs, self.device, seed=seed, amp=self.amp_dtype)
+
     def on_epoch_end(self, epoch: int, row: dict) -> None:
         """Called after epoch ``epoch`` (1-based) was checkpointed and logged."""
 
@@ -453,6 +478,8 @@ class Trainer:
                     bar.set_postfix(loss=f"{terms['loss']:.4f}")
                 row = {"epoch": epoch, "lr": self.optimizer.param_groups[0]["lr"]}
                 row.update({f"train_{k}": v / n for k, v in sums.items()})
+                if c.calibrate_samples > 0:
+                    self.calibrate()
                 row.update(self.evaluate())
                 row["time_s"] = time.perf_counter() - t0
                 self.epoch = epoch

@@ -40,6 +40,17 @@ class _StopAfter(Trainer):
             raise _Stop
 
 
+def _cut_and_resume(full: Trainer, cfg, train, val, out) -> Trainer:
+    """A run of ``cfg`` killed after epoch 1 and resumed, checked equal to ``full`` (fitted)."""
+    with pytest.raises(_Stop):
+        _StopAfter(cfg, train, val, out, progress=False).fit()
+    resumed = Trainer(cfg, train, val, out, resume=True, progress=False)
+    resumed.fit()
+    for k, v in full.model.state_dict().items():
+        assert torch.equal(v, resumed.model.state_dict()[k]), k
+    return resumed
+
+
 def test_training_reduces_the_loss(tmp_path):
     train, val = SyntheticBlobs(48, 16, seed=0), SyntheticBlobs(16, 16, seed=1)
     trainer = Trainer(_config(epochs=4), train, val, tmp_path, progress=False)
@@ -289,12 +300,40 @@ def test_symmetries_train_on_transformed_items_and_resume_exactly(tmp_path):
 
     full = Trainer(cfg, train, val, tmp_path / "full", progress=False)
     full.fit()
-    with pytest.raises(_Stop):
-        _StopAfter(cfg, train, val, tmp_path / "cut", progress=False).fit()
-    resumed = Trainer(cfg, train, val, tmp_path / "cut", resume=True, progress=False)
-    resumed.fit()
-    for k, v in full.model.state_dict().items():
-        assert torch.equal(v, resumed.model.state_dict()[k]), k
+    _cut_and_resume(full, cfg, train, val, tmp_path / "cut")
     plain = Trainer(_config(epochs=2), train, val, tmp_path / "plain", progress=False)
     plain.fit()
     assert not torch.equal(plain.model.head.weight, full.model.head.weight)
+
+
+def test_calibration_sets_validation_statistics_and_resumes_exactly(tmp_path):
+    from banet.calibrate import batchnorm_layers
+
+    train, val = SyntheticBlobs(24, 16, seed=0), SyntheticBlobs(8, 16, seed=1)
+    cfg = _config(epochs=2, calibrate_samples=12, symmetries=True)
+    full = Trainer(cfg, train, val, tmp_path / "full", progress=False)
+    means = []
+    evaluate = full.evaluate
+    full.evaluate = lambda: (
+        means.append([m.running_mean.clone() for m in batchnorm_layers(full.model)]) or evaluate()
+    )
+    full.fit()
+    # Validation saw the statistics of 12 fixed training items with dropout off, and the
+    # checkpoint holds them.
+    saved = batchnorm_layers(load_weights(tmp_path / "full" / "last.pt")[0])
+    assert full.calibrate() == 12
+    for a, b, c in zip(means[-1], batchnorm_layers(full.model), saved, strict=True):
+        torch.testing.assert_close(a, b.running_mean)
+        assert torch.equal(a, c.running_mean)
+    # ... which differ from training's running averages, and the run still resumes exactly.
+    off = _config(epochs=2, symmetries=True, calibrate_samples=0)
+    plain = Trainer(off, train, val, tmp_path / "p", progress=False)
+    plain.fit()
+    assert not torch.equal(plain.model.enc[0][1].running_var, full.model.enc[0][1].running_var)
+    for k, v in plain.model.state_dict().items():
+        if "running" not in k and "num_batches" not in k:
+            assert torch.equal(v, full.model.state_dict()[k]), k
+    resumed = _cut_and_resume(full, cfg, train, val, tmp_path / "cut")
+    assert [r["val_loss"] for r in resumed.history] == [r["val_loss"] for r in full.history]
+    with pytest.raises(ValueError, match="calibrate_samples"):
+        _config(calibrate_samples=-1)

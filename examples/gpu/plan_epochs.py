@@ -3,7 +3,7 @@
 The one-cycle schedule is fixed by ``--epochs`` at the start, so a run cut off by
 ``--max-minutes`` never anneals; this sizes it instead. Times a few AdamW steps of the default
 model at batch 32 with the trainer's mixed precision, adds a third of a step per validation
-batch, and prints the epoch count (details on stderr).
+and BatchNorm-calibration batch, and prints the epoch count (details on stderr).
 
     python examples/gpu/plan_epochs.py --train /tmp/banet-data/train --deadline 1765700000
 """
@@ -21,6 +21,7 @@ from banet.data import open_dataset, split_positions
 from banet.losses import dice_bce_loss
 from banet.model import UNet, UNetConfig
 from banet.symmetry import random_symmetry
+from banet.train import TrainConfig
 
 
 def step_seconds(
@@ -66,11 +67,19 @@ def main() -> int:
     p.add_argument("--min-epochs", type=int, default=5)
     p.add_argument("--max-epochs", type=int, default=120)
     p.add_argument("--symmetries", action="store_true", help="time `banet train --symmetries`")
+    p.add_argument(
+        "--calibrate-samples",
+        type=int,
+        default=TrainConfig().calibrate_samples,
+        help="`banet train --calibrate-samples` (default: its default)",
+    )
     args = p.parse_args()
     n = len(open_dataset(args.train))
     n_train, n_val = (len(split_positions(n, s)) for s in ("train", "val"))
     step = step_seconds(args.batch, args.device, args.repeats, args.warmup, args.symmetries)
-    epoch = (math.ceil(n_train / args.batch) + math.ceil(n_val / args.batch) / 3) * step + 1.0
+    n_cal = min(args.calibrate_samples, n_train)
+    forward = math.ceil(n_val / args.batch) + math.ceil(n_cal / args.batch)
+    epoch = (math.ceil(n_train / args.batch) + forward / 3) * step + 1.0
     budget = args.deadline - time.time() - args.startup
     epochs = max(args.min_epochs, min(args.max_epochs, int(args.safety * budget / epoch)))
     print(
