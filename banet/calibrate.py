@@ -63,7 +63,9 @@ def recalibrate_batchnorm(
         m.momentum = None
         m.train()  # normalise with, and accumulate, each batch's statistics
     seen = 0
-    cuda = [device] if device.type == "cuda" else []
+    cuda = []
+    if device.type == "cuda":
+        cuda = [torch.cuda.current_device() if device.index is None else device.index]
     try:
         with torch.random.fork_rng(devices=cuda):
             torch.manual_seed(seed)

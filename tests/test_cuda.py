@@ -100,6 +100,22 @@ def test_random_symmetry_on_cuda_matches_cpu():
         assert torch.equal(a, b.cpu())
 
 
+def test_batchnorm_calibration_matches_and_keeps_the_cuda_random_state():
+    from banet.calibrate import batchnorm_layers, recalibrate_batchnorm
+
+    torch.manual_seed(2)
+    x = [torch.randn(4, 4, 16, 16, 16) for _ in range(2)]
+    nets = [UNet(UNetConfig(widths=(4, 8, 16), convs=(1, 1, 1))).to(d) for d in ("cpu", "cuda")]
+    nets[1].load_state_dict(nets[0].state_dict())
+    for net in nets:
+        recalibrate_batchnorm(net, x, dropout=False)
+    for a, b in zip(*(batchnorm_layers(n) for n in nets), strict=True):
+        torch.testing.assert_close(a.running_var, b.running_var.cpu(), rtol=1e-4, atol=1e-5)
+    state = torch.cuda.get_rng_state()
+    recalibrate_batchnorm(nets[1], x, seed=3)
+    assert torch.equal(torch.cuda.get_rng_state(), state)
+
+
 def _split(obs, infos, i):
     o = {k: v[i] for k, v in obs.items()}
     info = {k: v[i] for k, v in infos.items() if not k.startswith("_") and not isinstance(v, dict)}
