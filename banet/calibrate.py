@@ -24,18 +24,26 @@ def batchnorm_layers(net: nn.Module) -> list[nn.modules.batchnorm._BatchNorm]:
     return [m for m in net.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]
 
 
+def calibration_batches(count: int, samples: int, batch_size: int, seed: int) -> list[list[int]]:
+    """Indices of ``min(samples, count)`` items of a ``count``-item dataset drawn from ``seed``
+    (in increasing order, to read shards sequentially), in batches of ``batch_size``."""
+    n = min(samples, count)
+    order = torch.randperm(count, generator=torch.Generator().manual_seed(seed))[:n]
+    order = order.sort().values.tolist()
+    return [order[i : i + batch_size] for i in range(0, n, batch_size)]
+
+
 @torch.no_grad()
 def recalibrate_batchnorm(
     net: nn.Module,
     inputs: Iterable[torch.Tensor],
-    device: str | torch.device | None = None,
     *,
     dropout: bool = True,
     seed: int = 0,
     amp: torch.dtype | None = None,
 ) -> int:
     """Replace the running statistics of every BatchNorm in ``net`` by their average over the
-    batches in ``inputs`` (network inputs ``(B, C, D, D, D)``).
+    batches in ``inputs`` (network inputs ``(B, C, D, D, D)``, moved to ``net``'s device).
 
     Each batch's mean and variance count equally (PyTorch's ``momentum=None``). ``dropout``:
     the network's dropout on, as in training (default), or off. Dropout draws from a generator
@@ -48,9 +56,7 @@ def recalibrate_batchnorm(
     layers = batchnorm_layers(net)
     if not layers:
         raise ValueError("net has no BatchNorm layers to recalibrate")
-    if device is None:
-        device = next(net.parameters()).device
-    device = torch.device(device)
+    device = next(net.parameters()).device
     was_training = net.training
     momenta = [m.momentum for m in layers]
     saved = [

@@ -202,7 +202,7 @@ def _add_calibrate(p: argparse.ArgumentParser) -> None:
 def _run_calibrate(args: argparse.Namespace) -> int:
     import torch
 
-    from banet.calibrate import recalibrate_batchnorm
+    from banet.calibrate import calibration_batches, recalibrate_batchnorm
     from banet.data import open_dataset
     from banet.model import load_weights, save_weights
 
@@ -212,20 +212,17 @@ def _run_calibrate(args: argparse.Namespace) -> int:
     if args.device == "cuda" and not torch.cuda.is_available():
         raise ValueError("--device cuda: CUDA is not available")
     ds = open_dataset(args.data, args.split)
-    n = min(args.samples, len(ds))
-    gen = torch.Generator().manual_seed(args.seed)
-    order = torch.randperm(len(ds), generator=gen)[:n].sort().values.tolist()
     net, extra = load_weights(args.weights, device=args.device)
-    if net.config.in_channels != ds[0]["input"].shape[0]:
+    channels = ds[0]["input"].shape[0]
+    if net.config.in_channels != channels:
         raise ValueError(
-            f"--data holds {ds[0]['input'].shape[0]}-channel inputs, the weights expect "
-            f"{net.config.in_channels}"
+            f"--data holds {channels}-channel inputs, the weights expect {net.config.in_channels}"
         )
     batches = (
-        torch.stack([ds[i]["input"] for i in order[k : k + args.batch_size]]).float()
-        for k in range(0, n, args.batch_size)
+        torch.stack([ds[i]["input"] for i in idx]).float()
+        for idx in calibration_batches(len(ds), args.samples, args.batch_size, args.seed)
     )
-    seen = recalibrate_batchnorm(net, batches, args.device, dropout=args.dropout, seed=args.seed)
+    seen = recalibrate_batchnorm(net, batches, dropout=args.dropout, seed=args.seed)
     extra["calibration"] = {
         "weights": str(args.weights),
         "data": str(args.data),

@@ -38,7 +38,7 @@ import torch
 from torch.utils.data import DataLoader, Dataset
 
 from banet.augment import CorrespondenceNoise, NoiseConfig
-from banet.calibrate import recalibrate_batchnorm
+from banet.calibrate import calibration_batches, recalibrate_batchnorm
 from banet.losses import DiceBCELoss
 from banet.metrics import dice_from_counts, summarize, tpr_from_counts
 from banet.model import UNet, UNetConfig, load_weights, save_weights
@@ -406,13 +406,12 @@ class Trainer:
         items (always the same ones, drawn from the run's seed); returns the items read."""
         c = self.config
         ds = self.clean_train_set
-        n = min(c.calibrate_samples, len(ds))
-        gen = torch.Generator().manual_seed(_epoch_seed(c.seed, 0, stream=2))
-        order = torch.randperm(len(ds), generator=gen)[:n].sort().values.tolist()
-        batches = [order[i : i + c.batch_size] for i in range(0, n, c.batch_size)]
+        batches = calibration_batches(
+            len(ds), c.calibrate_samples, c.batch_size, _epoch_seed(c.seed, 0, stream=2)
+        )
         inputs = (self._to_device(b)[0] for b in self.make_loader(ds, batches))
         seed = _epoch_seed(c.seed, 0, stream=3)
-        return recalibrate_batchnorm(self.model, inputs, self.device, seed=seed, amp=self.amp_dtype)
+        return recalibrate_batchnorm(self.model, inputs, seed=seed, amp=self.amp_dtype)
 
     def on_epoch_end(self, epoch: int, row: dict) -> None:
         """Called after epoch ``epoch`` (1-based) was checkpointed and logged."""
