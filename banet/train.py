@@ -6,12 +6,14 @@ validation DSC and TPR each epoch, a checkpoint every epoch (model, optimizer, s
 scaler, epoch, config, history), written atomically, from which ``resume=True`` continues
 exactly where the run stopped. ``correspondence_noise`` perturbs the training inputs the way a
 registered correspondence would (`banet.augment`); ``symmetries`` mirrors and turns them
-(`banet.symmetry`).
+(`banet.symmetry`). ``ema_decay`` keeps an exponential moving average of the weights beside
+them, validated and saved on its own (``ema_best.pt``).
 
 Files in ``out_dir``: ``last.pt`` and ``last.optim-<epoch>.pt`` (the checkpoint, every epoch;
 the optimizer state in a file of its own keeps each under 16 MiB for the default model),
 ``best.pt`` (float32 weights of the epoch with the best median validation DSC, read by
-`banet.model.load_weights`), ``log.csv`` (one row per epoch), ``config.json``, and ``tb/`` when
+`banet.model.load_weights`), ``ema_best.pt`` (the same for the weights' moving average, with
+``ema_decay``), ``log.csv`` (one row per epoch), ``config.json``, and ``tb/`` when
 TensorBoard is installed.
 
 Determinism: the weights are initialized from ``seed``; each epoch reseeds torch (dropout) and
@@ -45,7 +47,7 @@ from banet.model import UNet, UNetConfig, load_weights, save_weights
 from banet.symmetry import random_symmetry
 from dissect_env.fileio import atomic_write_bytes, atomic_write_text
 
-__all__ = ["CHECKPOINT_FORMAT", "HELP", "LOG_COLUMNS", "TrainConfig", "Trainer"]
+__all__ = ["CHECKPOINT_FORMAT", "EMA_LOG_COLUMNS", "HELP", "LOG_COLUMNS", "TrainConfig", "Trainer"]
 
 CHECKPOINT_FORMAT = "banet-train-checkpoint/1"
 _AMP = ("auto", "bf16", "fp16", "off")
@@ -70,6 +72,8 @@ LOG_COLUMNS = (
     "val_tpr_mean",
     "time_s",
 )
+# Appended to LOG_COLUMNS when the run keeps a moving average of the weights (`ema_decay`).
+EMA_LOG_COLUMNS = ("ema_val_loss", "ema_val_dsc_median", "ema_val_tpr_median")
 
 
 @dataclass(frozen=True)
@@ -114,6 +118,8 @@ class TrainConfig:
     calibrate_samples: int = 512
     """Training items over which BatchNorm statistics are averaged before each validation
     (`banet.calibrate`); 0: the running averages of training."""
+    ema_decay: float = 0.0
+    """Per-step decay of an exponential moving average of the weights; 0: none kept."""
 
     def __post_init__(self) -> None:
         if isinstance(self.model, dict):
@@ -133,6 +139,7 @@ class TrainConfig:
             "correspondence_noise": 0 <= self.correspondence_noise < 0.05,
             "noise_share": 0 < self.noise_share <= 1,
             "calibrate_samples": self.calibrate_samples >= 0,
+            "ema_decay": 0 <= self.ema_decay < 1,
         }
         for name, ok in checks.items():
             if not ok:
@@ -194,6 +201,12 @@ HELP = {
     "banet.calibrate), so that validation, best.pt and the checkpoints use them instead of "
     "the running averages of the epoch's last batches, which made the validation DSC of a "
     "mid-run checkpoint 0.24 where its weights give 0.67; 0: off",
+    "ema_decay": "also keep an exponential moving average of the weights, updated after every "
+    "step with this decay (0.999: an average over about the last 1000 steps, 7 epochs of the "
+    "paper's training set), which smooths the noise of the last steps out of the weights. It is "
+    "calibrated (calibrate_samples; its BatchNorm statistics are otherwise averaged like the "
+    "weights) and validated after the model each epoch (ema_val_* columns of log.csv) and "
+    "saved to ema_best.pt when its median DSC is its best so far; 0: none",
 }
 
 
@@ -287,11 +300,13 @@ class Trainer:
         self.steps_per_epoch = math.ceil(len(train_set) / config.batch_size)
         self.scheduler = self.build_scheduler(self.optimizer, self.steps_per_epoch)
         self.scaler = torch.amp.GradScaler("cuda", enabled=self.amp_dtype == torch.float16)
+        self.ema = self.build_ema(self.model) if config.ema_decay > 0 else None
         # Draws the training items' symmetries (`TrainConfig.symmetries`); reseeded every epoch.
         self.symmetry_generator = torch.Generator().manual_seed(_epoch_seed(config.seed, 0, 1))
         self.epoch = 0  # completed epochs
         self.history: list[dict] = []
         self.best_dsc = -math.inf
+        self.best_ema_dsc = -math.inf
         self._preloaded: dict[int, _Preloaded] = {}
         if resume and self.last_path.exists():
             self.load_checkpoint(self.last_path)
@@ -326,6 +341,12 @@ class Trainer:
             div_factor=c.div_factor,
             final_div_factor=c.final_div_factor,
         )
+
+    def build_ema(self, model: torch.nn.Module) -> torch.optim.swa_utils.AveragedModel:
+        """The moving average of ``model``'s weights (BatchNorm statistics averaged too)."""
+        swa = torch.optim.swa_utils
+        avg = swa.get_ema_multi_avg_fn(self.config.ema_decay)
+        return swa.AveragedModel(model, multi_avg_fn=avg, use_buffers=True)
 
     def batch_indices(self, n: int, shuffle: bool, seed: int) -> list[list[int]]:
         """Sample indices of each batch: a permutation drawn from ``seed``, or in order."""
@@ -367,13 +388,19 @@ class Trainer:
         self.scaler.step(self.optimizer)
         self.scaler.update()
         self.scheduler.step()
+        if self.ema is not None:
+            self.ema.update_parameters(self.model)
         return {k: float(v.detach()) for k, v in terms.items()}
 
     @torch.inference_mode()
-    def evaluate(self, dataset: Dataset | None = None) -> dict[str, float]:
-        """Loss parts and DSC/TPR summaries on ``dataset`` (default: the validation set)."""
+    def evaluate(
+        self, dataset: Dataset | None = None, net: torch.nn.Module | None = None
+    ) -> dict[str, float]:
+        """Loss parts and DSC/TPR summaries of ``net`` (default: the model being trained) on
+        ``dataset`` (default: the validation set)."""
         dataset = self.val_set if dataset is None else dataset
-        self.net.eval()
+        net = self.net if net is None else net
+        net.eval()
         sums = {"loss": 0.0, "dice": 0.0, "bce": 0.0}
         tp, fp, fn = [], [], []
         n = 0
@@ -381,7 +408,7 @@ class Trainer:
         for batch in self.make_loader(dataset, self.batch_indices(len(dataset), False, 0)):
             x, y = self._to_device(batch)
             with self._autocast():
-                logits = self.net(x)
+                logits = net(x)
             logits = logits.float()
             b = x.shape[0]
             for k, v in self.loss_fn.terms(logits, y).items():
@@ -401,9 +428,10 @@ class Trainer:
             out[f"val_{name}_mean"] = s.mean
         return out
 
-    def calibrate(self) -> int:
-        """Re-estimate the BatchNorm statistics over `TrainConfig.calibrate_samples` training
-        items (always the same ones, drawn from the run's seed); returns the items read."""
+    def calibrate(self, net: torch.nn.Module | None = None) -> int:
+        """Re-estimate the BatchNorm statistics of ``net`` (default: the model being trained)
+        over `TrainConfig.calibrate_samples` training items (always the same ones, drawn from
+        the run's seed); returns the items read."""
         c = self.config
         ds = self.clean_train_set
         batches = calibration_batches(
@@ -411,7 +439,8 @@ class Trainer:
         )
         inputs = (self._to_device(b)[0] for b in self.make_loader(ds, batches))
         seed = _epoch_seed(c.seed, 0, stream=3)
-        return recalibrate_batchnorm(self.model, inputs, seed=seed, amp=self.amp_dtype)
+        net = self.model if net is None else net
+        return recalibrate_batchnorm(net, inputs, seed=seed, amp=self.amp_dtype)
 
     def on_epoch_end(self, epoch: int, row: dict) -> None:
         """Called after epoch ``epoch`` (1-based) was checkpointed and logged."""
@@ -480,12 +509,20 @@ class Trainer:
                 if c.calibrate_samples > 0:
                     self.calibrate()
                 row.update(self.evaluate())
+                if self.ema is not None:
+                    ema_row = self._validate_ema()
+                    row.update(ema_row)
                 row["time_s"] = time.perf_counter() - t0
                 self.epoch = epoch
                 self.history.append(row)
                 if row["val_dsc_median"] > self.best_dsc:
                     self.best_dsc = row["val_dsc_median"]
                     save_weights(self.model, self.out_dir / "best.pt", extra=self._meta(row))
+                if self.ema is not None and row["ema_val_dsc_median"] > self.best_ema_dsc:
+                    self.best_ema_dsc = row["ema_val_dsc_median"]
+                    meta = self._meta({**row, **{k[4:]: v for k, v in ema_row.items()}})
+                    meta["ema_decay"] = c.ema_decay
+                    save_weights(self.ema.module, self.out_dir / "ema_best.pt", extra=meta)
                 self.save_checkpoint(self.last_path)
                 self._write_csv()
                 if writer is not None:
@@ -497,7 +534,13 @@ class Trainer:
                     tqdm.write(
                         f"epoch {epoch}/{c.epochs}: train loss {row['train_loss']:.4f}, "
                         f"val loss {row['val_loss']:.4f}, DSC {row['val_dsc_median']:.3f}, "
-                        f"TPR {row['val_tpr_median']:.3f} ({row['time_s']:.1f} s)"
+                        f"TPR {row['val_tpr_median']:.3f}"
+                        + (
+                            f", moving average DSC {row['ema_val_dsc_median']:.3f}"
+                            if self.ema is not None
+                            else ""
+                        )
+                        + f" ({row['time_s']:.1f} s)"
                     )
                 slowest = max(slowest, time.perf_counter() - t0)
                 self.on_epoch_end(epoch, row)
@@ -529,6 +572,8 @@ class Trainer:
             "scaler": self.scaler.state_dict(),
             "history": self.history,
             "best_dsc": self.best_dsc,
+            "ema": None if self.ema is None else self.ema.state_dict(),
+            "best_ema_dsc": self.best_ema_dsc,
         }
         self._save(state, path)
         for old in path.parent.glob(f"{path.stem}.optim-*.pt"):
@@ -576,8 +621,18 @@ class Trainer:
         self.epoch = int(state["epoch"])
         self.history = list(state["history"])
         self.best_dsc = float(state["best_dsc"])
+        if self.ema is not None:
+            self.ema.load_state_dict(state["ema"])
+            self.best_ema_dsc = float(state["best_ema_dsc"])
 
     # ---- helpers ----------------------------------------------------------------------------
+
+    def _validate_ema(self) -> dict[str, float]:
+        """The moving average's validation (calibrated like the model's): ``ema_val_*`` keys."""
+        if self.config.calibrate_samples > 0:
+            self.calibrate(self.ema.module)
+        out = self.evaluate(net=self.ema.module)
+        return {f"ema_{k}": v for k, v in out.items()}
 
     def _initial_weights(self, path: str) -> UNet:
         """The network of ``path``, checked against the configured architecture."""
@@ -662,10 +717,11 @@ class Trainer:
 
     def _write_csv(self) -> None:
         buf = io.StringIO()
-        w = csv.DictWriter(buf, fieldnames=LOG_COLUMNS, extrasaction="ignore")
+        columns = LOG_COLUMNS + (EMA_LOG_COLUMNS if self.ema is not None else ())
+        w = csv.DictWriter(buf, fieldnames=columns, extrasaction="ignore")
         w.writeheader()
         for row in self.history:
-            w.writerow({k: row.get(k, "") for k in LOG_COLUMNS})
+            w.writerow({k: row.get(k, "") for k in columns})
         atomic_write_text(self.out_dir / "log.csv", buf.getvalue())
 
     def _tensorboard(self):

@@ -13,7 +13,7 @@ from banet.cli import main
 from banet.metrics import binarize, dice_score, true_positive_rate
 from banet.model import UNetConfig, load_weights
 from banet.synthetic import SyntheticBlobs
-from banet.train import LOG_COLUMNS, TrainConfig, Trainer
+from banet.train import EMA_LOG_COLUMNS, LOG_COLUMNS, TrainConfig, Trainer
 
 TINY = UNetConfig(widths=(4, 8, 16), convs=(1, 1, 1), dropout=0.1)
 
@@ -337,3 +337,52 @@ def test_calibration_sets_validation_statistics_and_resumes_exactly(tmp_path):
     assert [r["val_loss"] for r in resumed.history] == [r["val_loss"] for r in full.history]
     with pytest.raises(ValueError, match="calibrate_samples"):
         _config(calibrate_samples=-1)
+
+
+class _Snapshots(Trainer):
+    """Records the model's parameters after every optimizer step."""
+
+    def train_step(self, batch):
+        out = super().train_step(batch)
+        self.snapshots.append([p.detach().clone() for p in self.model.parameters()])
+        return out
+
+
+def test_moving_average_of_the_weights_is_kept_validated_saved_and_resumed(tmp_path):
+    train, val = SyntheticBlobs(24, 16, seed=0), SyntheticBlobs(8, 16, seed=1)
+    cfg = _config(epochs=2, ema_decay=0.8, calibrate_samples=8)
+    full = _Snapshots(cfg, train, val, tmp_path / "full", progress=False)
+    full.snapshots = []
+    full.fit()
+    # The average follows w_ema <- 0.8 w_ema + 0.2 w after each of the 6 steps, from the first.
+    want = full.snapshots[0]
+    for snap in full.snapshots[1:]:
+        want = [0.8 * a + 0.2 * b for a, b in zip(want, snap, strict=True)]
+    got = list(full.ema.module.parameters())
+    assert len(full.snapshots) == 6
+    for a, b in zip(want, got, strict=True):
+        torch.testing.assert_close(a, b)
+    assert not torch.equal(got[-1], full.snapshots[-1][-1])
+    # It is validated on its own, logged, and its best epoch saved with its own scores.
+    rows = list(csv.DictReader(open(tmp_path / "full" / "log.csv")))
+    assert all(r["ema_val_dsc_median"] != "" for r in rows)
+    assert all(r["ema_val_loss"] != r["val_loss"] for r in rows)
+    best = max(full.history, key=lambda r: r["ema_val_dsc_median"])
+    model, extra = load_weights(tmp_path / "full" / "ema_best.pt")
+    assert extra["val_dsc_median"] == best["ema_val_dsc_median"]
+    assert extra["ema_decay"] == 0.8 and model.config == TINY
+    # The model itself trains exactly as without the average, and the run resumes exactly.
+    off = _config(epochs=2, calibrate_samples=8)
+    plain = Trainer(off, train, val, tmp_path / "p", progress=False)
+    plain.fit()
+    for k, v in plain.model.state_dict().items():
+        assert torch.equal(v, full.model.state_dict()[k]), k
+    assert not (tmp_path / "p" / "ema_best.pt").exists()
+    assert tuple(rows[0]) == LOG_COLUMNS + EMA_LOG_COLUMNS
+    assert tuple(next(csv.DictReader(open(tmp_path / "p" / "log.csv")))) == LOG_COLUMNS
+    resumed = _cut_and_resume(full, cfg, train, val, tmp_path / "cut")
+    for k, v in full.ema.state_dict().items():
+        assert torch.equal(v, resumed.ema.state_dict()[k]), k
+    assert [r["ema_val_loss"] for r in resumed.history] == [r["ema_val_loss"] for r in full.history]
+    with pytest.raises(ValueError, match="ema_decay"):
+        _config(ema_decay=1.0)

@@ -116,6 +116,25 @@ def test_batchnorm_calibration_matches_and_keeps_the_cuda_random_state():
     assert torch.equal(torch.cuda.get_rng_state(), state)
 
 
+def test_training_on_cuda_with_preload_calibration_and_moving_average(tmp_path):
+    """`banet train`'s CUDA path as the GPU runs use it (AMP, preload, calibration, average)."""
+    from banet.model import load_weights
+    from banet.synthetic import SyntheticBlobs
+    from banet.train import TrainConfig, Trainer
+
+    tiny = UNetConfig(widths=(4, 8, 16), convs=(1, 1, 1), dropout=0.1)
+    cfg = TrainConfig(
+        model=tiny, epochs=2, batch_size=8, lr=3e-2, device="cuda", preload=True,
+        calibrate_samples=8, ema_decay=0.8, symmetries=True,
+    )  # fmt: skip
+    train, val = SyntheticBlobs(24, 16, seed=0), SyntheticBlobs(8, 16, seed=1)
+    trainer = Trainer(cfg, train, val, tmp_path, progress=False)
+    history = trainer.fit()
+    assert all(np.isfinite(r["val_loss"]) and np.isfinite(r["ema_val_loss"]) for r in history)
+    assert history[-1]["ema_val_loss"] != history[-1]["val_loss"]
+    assert load_weights(tmp_path / "ema_best.pt")[0].config == tiny
+
+
 def _split(obs, infos, i):
     o = {k: v[i] for k, v in obs.items()}
     info = {k: v[i] for k, v in infos.items() if not k.startswith("_") and not isinstance(v, dict)}

@@ -54,6 +54,7 @@ if [ -n "${RESUME_FROM:-}" ] && [ -f "$RESUME_FROM/last.pt" ]; then
   state "resume $RESUME_FROM: epoch $(tail -1 $RUN/log.csv | cut -d, -f1) of $EPOCHS"
 else
   case " ${TRAIN_ARGS:-} " in *" --symmetries "*) PLAN_ARGS="${PLAN_ARGS:-} --symmetries" ;; esac
+  case " ${TRAIN_ARGS:-} " in *" --ema-decay "*) PLAN_ARGS="${PLAN_ARGS:-} --ema" ;; esac
   EPOCHS=$(python3 examples/gpu/plan_epochs.py --device $DEV --repeats ${PLAN_REPEATS:-12} ${PLAN_ARGS:-} --train $TRAIN --deadline $PIPE_DEADLINE 2>> $P/state)
 fi
 MINUTES=$(python3 -c "import time; print(round(max(1.0, ($PIPE_DEADLINE - time.time()) / 60), 2))")

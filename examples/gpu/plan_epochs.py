@@ -73,12 +73,16 @@ def main() -> int:
         default=TrainConfig().calibrate_samples,
         help="`banet train --calibrate-samples` (default: its default)",
     )
+    p.add_argument(
+        "--ema", action="store_true", help="`banet train --ema-decay`: validated twice an epoch"
+    )
     args = p.parse_args()
     n = len(open_dataset(args.train))
     n_train, n_val = (len(split_positions(n, s)) for s in ("train", "val"))
     step = step_seconds(args.batch, args.device, args.repeats, args.warmup, args.symmetries)
     n_cal = min(args.calibrate_samples, n_train)
     forward = math.ceil(n_val / args.batch) + math.ceil(n_cal / args.batch)
+    forward *= 2 if args.ema else 1
     epoch = (math.ceil(n_train / args.batch) + forward / 3) * step + 1.0
     budget = args.deadline - time.time() - args.startup
     epochs = max(args.min_epochs, min(args.max_epochs, int(args.safety * budget / epoch)))
