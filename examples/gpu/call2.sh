@@ -10,7 +10,9 @@
 source "$(dirname "$0")/common.sh"
 T_CALL=$(date +%s)
 python3 .warp-b/install.py || exit 1
-python3 -c "import lzma, shutil; shutil.copyfileobj(lzma.open('.warp-c/warp-clang.so.xz'), open('/tmp/warp/site/warp/bin/warp-clang.so', 'wb'))" || exit 1
+# .warp-b, .warp-c and the repository pass 64 MiB since 2026-12-21: carry .warp-c with the next
+# call instead (`bash examples/gpu/clang.sh`) when this one is refused.
+[ -f .warp-c/warp-clang.so.xz ] && { bash "$(dirname "$0")/clang.sh" || exit 1; }
 [ -d .wheels-b ] && python3 -m pip install -q --no-deps --no-index --no-compile --target /tmp/pylib .wheels-b/*.whl
 python3 -c "import warp as wp; wp.init(); print('warp', wp.__version__, 'cpu', wp.is_cpu_available(), wp.get_cuda_devices())"
 if [ "${PIPELINE:-1}" != 0 ]; then
