@@ -12,9 +12,9 @@ them, validated and saved on its own (``ema_best.pt``).
 Files in ``out_dir``: ``last.pt`` and ``last.optim-<epoch>.pt`` (the checkpoint, every epoch;
 the optimizer state in a file of its own keeps each under 16 MiB for the default model),
 ``best.pt`` (float32 weights of the epoch with the best median validation DSC, read by
-`banet.model.load_weights`), ``ema_best.pt`` (the same for the weights' moving average, with
-``ema_decay``), ``log.csv`` (one row per epoch), ``config.json``, and ``tb/`` when
-TensorBoard is installed.
+`banet.model.load_weights`), ``ema_best.pt`` and ``ema_last.pt`` (with ``ema_decay``: the
+weights' moving average at its best validation and after the latest epoch), ``log.csv`` (one
+row per epoch), ``config.json``, and ``tb/`` when TensorBoard is installed.
 
 Determinism: the weights are initialized from ``seed``; each epoch reseeds torch (dropout) and
 the shuffling generator from (seed, epoch), so a resumed run draws the same numbers as an
@@ -206,7 +206,8 @@ HELP = {
     "paper's training set), which smooths the noise of the last steps out of the weights. It is "
     "calibrated (calibrate_samples; its BatchNorm statistics are otherwise averaged like the "
     "weights) and validated after the model each epoch (ema_val_* columns of log.csv) and "
-    "saved to ema_best.pt when its median DSC is its best so far; 0: none",
+    "saved to ema_best.pt when its median DSC is its best so far, and to ema_last.pt after "
+    "every epoch; 0: none",
 }
 
 
@@ -523,6 +524,10 @@ class Trainer:
                     meta = self._meta({**row, **{k[4:]: v for k, v in ema_row.items()}})
                     meta["ema_decay"] = c.ema_decay
                     save_weights(self.ema.module, self.out_dir / "ema_best.pt", extra=meta)
+                if self.ema is not None:  # the latest average, whatever its validation noise
+                    meta = self._meta({**row, **{k[4:]: v for k, v in ema_row.items()}})
+                    meta["ema_decay"] = c.ema_decay
+                    save_weights(self.ema.module, self.out_dir / "ema_last.pt", extra=meta)
                 self.save_checkpoint(self.last_path)
                 self._write_csv()
                 if writer is not None:

@@ -371,6 +371,10 @@ def test_moving_average_of_the_weights_is_kept_validated_saved_and_resumed(tmp_p
     model, extra = load_weights(tmp_path / "full" / "ema_best.pt")
     assert extra["val_dsc_median"] == best["ema_val_dsc_median"]
     assert extra["ema_decay"] == 0.8 and model.config == TINY
+    last, extra = load_weights(tmp_path / "full" / "ema_last.pt")
+    assert extra["epoch"] == 2 and extra["val_dsc_median"] == full.history[-1]["ema_val_dsc_median"]
+    for a, b in zip(last.parameters(), full.ema.module.parameters(), strict=True):
+        assert torch.equal(a, b)
     # The model itself trains exactly as without the average, and the run resumes exactly.
     off = _config(epochs=2, calibrate_samples=8)
     plain = Trainer(off, train, val, tmp_path / "p", progress=False)
