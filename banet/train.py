@@ -519,15 +519,13 @@ class Trainer:
                 if row["val_dsc_median"] > self.best_dsc:
                     self.best_dsc = row["val_dsc_median"]
                     save_weights(self.model, self.out_dir / "best.pt", extra=self._meta(row))
-                if self.ema is not None and row["ema_val_dsc_median"] > self.best_ema_dsc:
-                    self.best_ema_dsc = row["ema_val_dsc_median"]
-                    meta = self._meta({**row, **{k[4:]: v for k, v in ema_row.items()}})
-                    meta["ema_decay"] = c.ema_decay
-                    save_weights(self.ema.module, self.out_dir / "ema_best.pt", extra=meta)
                 if self.ema is not None:  # the latest average, whatever its validation noise
                     meta = self._meta({**row, **{k[4:]: v for k, v in ema_row.items()}})
                     meta["ema_decay"] = c.ema_decay
                     save_weights(self.ema.module, self.out_dir / "ema_last.pt", extra=meta)
+                    if row["ema_val_dsc_median"] > self.best_ema_dsc:
+                        self.best_ema_dsc = row["ema_val_dsc_median"]
+                        save_weights(self.ema.module, self.out_dir / "ema_best.pt", extra=meta)
                 self.save_checkpoint(self.last_path)
                 self._write_csv()
                 if writer is not None:
