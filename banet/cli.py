@@ -282,24 +282,35 @@ def _run_generate(args: argparse.Namespace) -> int:
     return 0
 
 
-def _add_pack_arguments(p: argparse.ArgumentParser, source: str, help_in: str, help_out: str):
-    """The arguments `banet pack` and `banet unpack` share: what to read, where to write."""
-    p.add_argument(source, help=help_in)
-    p.add_argument("--out", required=True, help=help_out)
+def _add_workers_and_progress(p: argparse.ArgumentParser) -> None:
     p.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
 
 def _add_pack(p: argparse.ArgumentParser) -> None:
-    _add_pack_arguments(
-        p, "data", "dataset directory made by `banet generate`", "pack file to write (.npz)"
+    p.add_argument("data", help="dataset directory made by `banet generate`")
+    p.add_argument("--out", required=True, help="pack file to write (.npz)")
+    _add_workers_and_progress(p)
+    p.add_argument(
+        "--shards",
+        metavar="START:STOP",
+        default=":",
+        help="pack only these shards (Python slice indices, STOP excluded), as a part that "
+        "`banet unpack` appends after the parts before it; for transfers with a size limit "
+        "(default: all)",
     )
 
 
 def _run_pack(args: argparse.Namespace) -> int:
-    from banet.packs import pack_dataset
+    from banet.packs import pack_dataset, parse_shard_range
 
-    s = pack_dataset(args.data, args.out, workers=args.workers, progress=not args.no_progress)
+    s = pack_dataset(
+        args.data,
+        args.out,
+        workers=args.workers,
+        progress=not args.no_progress,
+        shards=parse_shard_range(args.shards),
+    )
     print(
         f"packed {s.samples} samples of {s.shards} shards into {args.out}: "
         f"{s.bytes / 2**20:.1f} MiB ({s.bytes / max(s.samples, 1) / 1024:.1f} KiB a sample), "
@@ -309,26 +320,31 @@ def _run_pack(args: argparse.Namespace) -> int:
 
 
 def _add_unpack(p: argparse.ArgumentParser) -> None:
-    _add_pack_arguments(
-        p, "pack", "pack file made by `banet pack`", "dataset directory (resumes if it exists)"
+    p.add_argument(
+        "pack",
+        nargs="+",
+        help="pack file made by `banet pack`, or its parts in order (`--shards`)",
     )
+    p.add_argument("--out", required=True, help="dataset directory (resumes if it exists)")
+    _add_workers_and_progress(p)
 
 
 def _run_unpack(args: argparse.Namespace) -> int:
     from banet.packs import format_unpack, unpack_dataset
 
-    summary = unpack_dataset(
-        args.pack, args.out, workers=args.workers, progress=not args.no_progress
-    )
-    print(format_unpack(summary))
-    if summary.resimulated or summary.dropped:
-        print(
-            f"banet unpack: warning: {summary.resimulated + summary.dropped} tissues did not "
-            f"replay on this machine ({summary.resimulated} simulated again, "
-            f"{summary.dropped} dropped; a dropped sample shifts the position-based "
-            f"train/validation split)",
-            file=sys.stderr,
+    for pack in args.pack:
+        summary = unpack_dataset(
+            pack, args.out, workers=args.workers, progress=not args.no_progress
         )
+        print(f"{pack}: {format_unpack(summary)}")
+        if summary.resimulated or summary.dropped:
+            print(
+                f"banet unpack: warning: {summary.resimulated + summary.dropped} tissues of "
+                f"{pack} did not replay on this machine ({summary.resimulated} simulated again, "
+                f"{summary.dropped} dropped; a dropped sample shifts the position-based "
+                f"train/validation split)",
+                file=sys.stderr,
+            )
     return 0
 
 

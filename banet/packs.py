@@ -48,7 +48,8 @@ from dissect_env.fileio import atomic_savez
 from dissect_env.sim import Material, force_grasp
 from dissect_env.tissue import MeshError, TetMesh, TissueConfig, generate_tissue
 
-PACK_VERSION = 1
+PACK_VERSION = 2
+"""Version 2 adds the shard range of a part; version 1 packs (whole datasets) still read."""
 NODE_TOLERANCE = 1e-6
 """Metres: a replayed tissue with the packed one's connectivity whose node centroid, spread and
 `NODE_PROJECTIONS` random unit projections of all coordinates differ from the packed ones by
@@ -103,6 +104,31 @@ class UnpackSummary:
     dropped: int
     """Tissue did not replay and simulating it again failed."""
     seconds: float
+
+
+@dataclass(frozen=True)
+class Pack:
+    """What a pack file holds: its dataset's manifest up to the part's last shard, and the
+    sample records of shards `first_shard` on (all of them for a whole dataset)."""
+
+    manifest: Manifest
+    first_shard: int
+    shards: list[list[dict[str, np.ndarray]]]
+
+
+def parse_shard_range(text: str) -> tuple[int, int | None]:
+    """`START:STOP` (either may be empty) as (start, stop or None); Python's slice rules."""
+    parts = text.split(":")
+    try:
+        if len(parts) != 2:
+            raise ValueError
+        start = int(parts[0]) if parts[0] else 0
+        stop = int(parts[1]) if parts[1] else None
+    except ValueError:
+        raise ValueError(f"shards: expected START:STOP (shard indices), got {text!r}") from None
+    if start < 0 or (stop is not None and stop <= start):
+        raise ValueError(f"shards: expected 0 <= START < STOP, got {text!r}")
+    return start, stop
 
 
 # ----------------------------------------------------------------------------- the record
@@ -292,9 +318,14 @@ def _decode(columns: dict[str, np.ndarray], count: int) -> list[dict[str, np.nda
 
 
 def pack_dataset(
-    data: str | os.PathLike, out: str | os.PathLike, workers: int = 1, progress: bool = True
+    data: str | os.PathLike,
+    out: str | os.PathLike,
+    workers: int = 1,
+    progress: bool = True,
+    shards: tuple[int, int | None] = (0, None),
 ) -> PackSummary:
-    """Write the pack of the dataset in `data` to the file `out` (atomically)."""
+    """Write the pack of the dataset in `data` to the file `out` (atomically); `shards`
+    (start, stop or None for the end) packs that range of its shards only, as a part."""
     from tqdm import tqdm
 
     if workers < 1:
@@ -305,24 +336,31 @@ def pack_dataset(
     manifest = Manifest.load(data)
     if manifest.count == 0:
         raise ValueError(f"data: {data} has no finished sample to pack")
+    first, stop = shards
+    stop = len(manifest.shards) if stop is None else stop
+    if not 0 <= first < stop <= len(manifest.shards):
+        raise ValueError(
+            f"shards: expected a range within the dataset's {len(manifest.shards)} shards, got "
+            f"{first}:{stop}"
+        )
+    manifest.shards = manifest.shards[:stop]
     tissue = SampleConfig.from_dict(manifest.config).tissue
     start = time.perf_counter()
     records: list[dict[str, np.ndarray]] = []
-    bar = tqdm(total=manifest.count, unit="sample", desc="pack", disable=not progress)
+    part = manifest.shards[first:]
+    bar = tqdm(total=sum(s.count for s in part), unit="sample", desc="pack", disable=not progress)
     with task_pool(workers) as pool:
-        futures = [
-            pool.submit(_pack_shard, (data, s, manifest.seed, tissue)) for s in manifest.shards
-        ]
+        futures = [pool.submit(_pack_shard, (data, s, manifest.seed, tissue)) for s in part]
         for future in futures:
             shard = future.result()
             records.extend(shard)
             bar.update(len(shard))
     bar.close()
-    header = asdict(manifest)
-    text = json.dumps({"pack_version": PACK_VERSION, "manifest": header})
+    header = {"pack_version": PACK_VERSION, "manifest": asdict(manifest), "first_shard": first}
+    text = json.dumps(header)
     atomic_savez(out, header=np.frombuffer(text.encode(), np.uint8), **_encode(records))
     return PackSummary(
-        len(records), len(manifest.shards), Path(out).stat().st_size, time.perf_counter() - start
+        len(records), len(part), Path(out).stat().st_size, time.perf_counter() - start
     )
 
 
@@ -339,8 +377,8 @@ _RECORD_COLUMNS = (
 )
 
 
-def read_pack(path: str | os.PathLike) -> tuple[Manifest, list[list[dict[str, np.ndarray]]]]:
-    """The source dataset's manifest and, per shard, its sample records."""
+def read_pack(path: str | os.PathLike) -> Pack:
+    """The pack in file `path`: its dataset's manifest and, per packed shard, its records."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"pack: no file {path}")
@@ -355,8 +393,8 @@ def read_pack(path: str | os.PathLike) -> tuple[Manifest, list[list[dict[str, np
     try:
         head = json.loads(columns.pop("header").tobytes())
         version, raw = head["pack_version"], head["manifest"]
-        if version != PACK_VERSION:
-            raise ValueError(f"pack version {version}, expected {PACK_VERSION}")
+        if version not in (1, PACK_VERSION):
+            raise ValueError(f"pack version {version}, expected 1 to {PACK_VERSION}")
         if raw.get("schema_version") != SCHEMA_VERSION:
             raise ValueError(
                 f"dataset schema {raw.get('schema_version')}, expected {SCHEMA_VERSION}"
@@ -364,6 +402,9 @@ def read_pack(path: str | os.PathLike) -> tuple[Manifest, list[list[dict[str, np
         raw["shards"] = [ShardInfo(**s) for s in raw["shards"]]
         manifest = Manifest(**raw)
         SampleConfig.from_dict(manifest.config)
+        first = int(head.get("first_shard", 0))
+        if not 0 <= first < len(manifest.shards):
+            raise ValueError(f"first shard {first} of {len(manifest.shards)}")
         missing = [
             n for n in (*_RECORD_COLUMNS, *(f"{r}.lengths" for r in _RAGGED)) if n not in columns
         ]
@@ -371,11 +412,12 @@ def read_pack(path: str | os.PathLike) -> tuple[Manifest, list[list[dict[str, np
             raise ValueError(f"no column {', '.join(missing)}")
         if any(np.ndim(columns[n]) < 1 for n in columns):
             raise ValueError("a column is not an array of rows")
-        records = _decode(columns, manifest.count)
+        part = manifest.shards[first:]
+        records = _decode(columns, sum(s.count for s in part))
     except (KeyError, TypeError, AttributeError, ValueError) as exc:
         raise ValueError(f"pack: {path} is not a valid pack ({exc})") from None
-    bounds = np.cumsum([0] + [s.count for s in manifest.shards])
-    return manifest, [records[a:b] for a, b in itertools.pairwise(bounds)]
+    bounds = np.cumsum([0] + [s.count for s in part])
+    return Pack(manifest, first, [records[a:b] for a, b in itertools.pairwise(bounds)])
 
 
 def _unpack_shard(args: tuple[str, dict, int, list[dict]]) -> tuple[str, int, dict[str, int]]:
@@ -409,18 +451,16 @@ def _resumable(out: Path, source: Manifest) -> Manifest:
         source.config,
         solver,
     )
-    if (
-        not same
-        or len(done.shards) > len(source.shards)
-        or any(
-            (d.file, d.first_attempt) != (s.file, s.first_attempt)
-            for d, s in zip(done.shards, source.shards, strict=False)
-        )
+    # Shards beyond the pack's are allowed: a pack of the first part, unpacked again after
+    # the later parts, has nothing left to do.
+    if not same or any(
+        (d.file, d.first_attempt) != (s.file, s.first_attempt)
+        for d, s in zip(done.shards, source.shards, strict=False)
     ):
         raise ValueError(f"out: {out} holds another dataset; use another directory")
     for info in done.shards:
         check_shard(out, info, "out")
-    done.num_samples = source.num_samples
+    done.num_samples = max(done.num_samples, source.num_samples)
     return done
 
 
@@ -439,23 +479,31 @@ def _in_order(pool, tasks: list, window: int) -> Iterator:
 def unpack_dataset(
     pack: str | os.PathLike, out: str | os.PathLike, workers: int = 1, progress: bool = True
 ) -> UnpackSummary:
-    """Rebuild the dataset of `pack` under `out` (resuming shards already rebuilt there)."""
+    """Rebuild the dataset of `pack` under `out` (resuming shards already rebuilt there); a
+    part goes after the shards before it, which `out` must hold already."""
     from tqdm import tqdm
 
     if workers < 1:
         raise ValueError(f"workers: expected at least 1, got {workers}")
-    source, shards = read_pack(pack)
+    source = read_pack(pack)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    manifest = _resumable(out, source)
+    manifest = _resumable(out, source.manifest)
+    have, first = len(manifest.shards), source.first_shard
+    if have < first:
+        raise ValueError(
+            f"pack: {pack} holds shards {first} to {len(source.manifest.shards) - 1} of its "
+            f"dataset, {out} only {have} before them: unpack the parts before it first"
+        )
     manifest.save(out)
     start = time.perf_counter()
-    todo = list(zip(source.shards, shards, strict=True))[len(manifest.shards) :]
+    todo = list(zip(source.manifest.shards[first:], source.shards, strict=True))[have - first :]
     total = dict.fromkeys(_OUTCOMES, 0)
-    done = sum(s.count for s in source.shards[: len(manifest.shards)])
-    bar = tqdm(total=source.count, initial=done, unit="sample", desc="unpack", disable=not progress)
+    part = sum(s.count for s in source.manifest.shards[first:])
+    done = part - sum(info.count for info, _ in todo)
+    bar = tqdm(total=part, initial=done, unit="sample", desc="unpack", disable=not progress)
     tasks = [
-        (_unpack_shard, (str(out / info.file), source.config, source.seed, recs))
+        (_unpack_shard, (str(out / info.file), source.manifest.config, manifest.seed, recs))
         for info, recs in todo
     ]
     with task_pool(workers) as pool:

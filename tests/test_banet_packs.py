@@ -16,6 +16,7 @@ from banet.packs import (
     _replay_quality,
     dequantize,
     pack_dataset,
+    parse_shard_range,
     quantize,
     read_pack,
     unpack_dataset,
@@ -73,9 +74,9 @@ def test_sample_config_survives_json():
 def test_pack_finds_attempts_and_is_small(dataset, packed):
     path, summary = packed
     assert (summary.samples, summary.shards) == (4, 2)
-    manifest, shards = read_pack(path)
-    assert manifest == Manifest.load(dataset)
-    assert [[int(r["attempt"]) for r in shard] for shard in shards] == [[2, 3], [5, 7]]
+    pack = read_pack(path)
+    assert pack.manifest == Manifest.load(dataset) and pack.first_shard == 0
+    assert [[int(r["attempt"]) for r in shard] for shard in pack.shards] == [[2, 3], [5, 7]]
     dataset_bytes = sum(f.stat().st_size for f in dataset.glob("shard-*.zip"))
     assert summary.bytes < dataset_bytes / 20
 
@@ -129,6 +130,27 @@ def test_a_tissue_that_does_not_replay_is_simulated_again(dataset, packed, tmp_p
         assert np.array_equal(original[name], rebuilt[name]), name
 
 
+def test_parts_unpack_in_order_into_the_whole_dataset(dataset, packed, tmp_path):
+    one, two = tmp_path / "one.npz", tmp_path / "two.npz"
+    assert pack_dataset(dataset, one, progress=False, shards=(0, 1)).samples == 2
+    assert pack_dataset(dataset, two, progress=False, shards=(1, None)).samples == 2
+    assert read_pack(two).first_shard == 1 and len(read_pack(two).shards) == 1
+    with pytest.raises(ValueError, match=r"holds shards 1 to 1 .* only 0 before them"):
+        unpack_dataset(two, tmp_path / "wrong", progress=False)
+    whole, parts = tmp_path / "whole", tmp_path / "parts"
+    unpack_dataset(packed[0], whole, progress=False)
+    assert unpack_dataset(one, parts, progress=False).count == 2
+    summary = unpack_dataset(two, parts, progress=False)
+    assert (summary.count, summary.identical) == (4, 2)
+    assert Manifest.load(parts) == Manifest.load(whole)
+    for a, b in zip(_all_samples(whole), _all_samples(parts), strict=True):
+        for name in a:
+            assert np.array_equal(a[name], b[name]), name
+    # the first part again: nothing left to do; the dataset stays whole
+    assert unpack_dataset(one, parts, progress=False).identical == 0
+    assert Manifest.load(parts) == Manifest.load(whole)
+
+
 def test_replay_check_tells_rounding_from_a_different_tissue():
     mesh = generate_tissue(DROPPY.tissue, sample_rng(11, 2))
     sample = {"nodes": mesh.nodes, "tets": mesh.tets, "displacement": np.zeros_like(mesh.nodes)}
@@ -170,7 +192,7 @@ def test_bad_input_is_refused(dataset, packed, tmp_path):
     unpack_dataset(packed[0], rebuilt, progress=False)
     with pytest.raises(ValueError, match="solved with 'cpu\\+pack'"):
         gen.generate(rebuilt, 6, seed=11, config=DROPPY, shard_size=2, progress=False)
-    # a pack of the first shard only does not resume into the two-shard rebuild
+    # a pack of the first shard only adds nothing to the two-shard rebuild, and leaves it whole
     first = tmp_path / "first"
     first.mkdir()
     manifest = Manifest.load(dataset)
@@ -178,8 +200,16 @@ def test_bad_input_is_refused(dataset, packed, tmp_path):
     manifest.save(first)
     (first / "shard-00000.zip").write_bytes((dataset / "shard-00000.zip").read_bytes())
     pack_dataset(first, tmp_path / "first.npz", progress=False)
-    with pytest.raises(ValueError, match=r"out: .* holds another dataset"):
-        unpack_dataset(tmp_path / "first.npz", rebuilt, progress=False)
+    before = Manifest.load(rebuilt)
+    summary = unpack_dataset(tmp_path / "first.npz", rebuilt, progress=False)
+    assert summary.count == 4 and summary.identical == 0
+    assert Manifest.load(rebuilt) == before
+    for bad in ((1, 1), (0, 3), (2, None)):
+        with pytest.raises(ValueError, match=r"shards: expected a range within the dataset's 2"):
+            pack_dataset(dataset, tmp_path / "p.npz", shards=bad)
+    for text in ("1", "a:2", "2:1", "-1:"):
+        with pytest.raises(ValueError, match=r"shards: expected"):
+            parse_shard_range(text)
     (first / "shard-00000.zip").write_bytes(b"changed")
     with pytest.raises(ValueError, match=r"data: shard shard-00000\.zip is missing or corrupt"):
         pack_dataset(first, tmp_path / "again.npz", progress=False)
@@ -192,3 +222,13 @@ def test_cli_pack_and_unpack(dataset, tmp_path, capsys):
     assert main(["unpack", str(pack), "--out", str(tmp_path / "d"), "--no-progress"]) == 0
     assert "4 replayed identically" in capsys.readouterr().out
     assert main(["unpack", str(tmp_path / "none.npz"), "--out", str(tmp_path / "e")]) == 2
+    capsys.readouterr()
+    parts = [str(tmp_path / "p1.npz"), str(tmp_path / "p2.npz")]
+    for part, shards in zip(parts, (":1", "1:"), strict=True):
+        assert main(["pack", str(dataset), "--out", part, "--shards", shards, "--no-progress"]) == 0
+    assert "packed 2 samples of 1 shards" in capsys.readouterr().out
+    assert main(["unpack", *parts, "--out", str(tmp_path / "f"), "--no-progress"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert out[0].startswith(f"{parts[0]}: samples: 2 in the dataset")
+    assert out[1].startswith(f"{parts[1]}: samples: 4 in the dataset")
+    assert main(["pack", str(dataset), "--out", parts[0], "--shards", "x"]) == 2

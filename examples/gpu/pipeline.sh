@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Runs detached (setsid, started by start_pipeline.sh) across the calls on one warm GPU machine:
-# the training set (generated, or unpacked from TRAIN_PACK) and the test set, a one-cycle
+# the training set (generated, or unpacked from TRAIN_PACK: a pack or its parts) and the test set, a one-cycle
 # schedule sized to the time left, training, evaluation.
 # Reads PIPE_DEADLINE (unix time by which training must end) and GEN_WORKERS; writes /tmp/pipe/
 # (logs, state) and $RUN (checkpoints); collect.sh copies what matters to $OUT in each call.
@@ -21,9 +21,10 @@ if [ -n "${TRAIN_PACK:-}" ]; then
   # in a folder of their own (a generated set there would refuse them).
   TRAIN=$DATA/train-pack
   state "training set from $TRAIN_PACK"
-  python3 -m banet.cli unpack "$TRAIN_PACK" --out $TRAIN --workers ${GEN_WORKERS:-13} \
+  # shellcheck disable=SC2086  # TRAIN_PACK: the pack's parts, in order
+  python3 -m banet.cli unpack $TRAIN_PACK --out $TRAIN --workers ${GEN_WORKERS:-13} \
     --no-progress > $P/unpack_train.txt 2>&1 || { state "failed: unpack"; exit 1; }
-  state "$(grep -E "^samples:|^banet unpack: warning" $P/unpack_train.txt)"
+  state "$(grep -E ": samples:|^banet unpack: warning" $P/unpack_train.txt)"
 elif TRAIN=$DATA/train && state "training set ${GEN_ARGS:-}" && ! train_set $TRAIN ${GEN_ARGS:-}; then
   # A GEN_ARGS path that fails (say the batched CUDA one) falls back to the per-sample path, in
   # a fresh folder: its samples differ by rounding, so they must not resume the other's shards.

@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Sourced by call2.sh and call3.sh: start pipeline.sh detached (setsid, so that it outlives the
-# call) from a copy of the project in /tmp/proj. Its inputs, TRAIN_PACK (a file) and
+# call) from a copy of the project in /tmp/proj. Its inputs, TRAIN_PACK (files: a pack, or its
+# parts in order) and
 # RESUME_FROM (a folder), are copied to /tmp/inputs first: the next call's transfer may replace
 # the working tree they came in. PIPE_MINUTES: minutes from now by which training must end.
 if [ -f /tmp/pipeline.pid ] && kill -0 "$(cat /tmp/pipeline.pid)" 2>/dev/null; then
@@ -10,8 +11,13 @@ fi
 rm -rf /tmp/proj /tmp/inputs "${PIPE:-/tmp/pipe}" && mkdir -p /tmp/proj /tmp/inputs || return 1
 cp -r banet dissect_env robots agents examples tests pyproject.toml /tmp/proj/ || return 1
 if [ -n "${TRAIN_PACK:-}" ]; then
-  cp "$TRAIN_PACK" /tmp/inputs/train.npz || return 1
-  export TRAIN_PACK=/tmp/inputs/train.npz
+  packs=
+  for f in $TRAIN_PACK; do
+    n=/tmp/inputs/train-part$(( $(wc -w <<< "$packs") + 1 )).npz
+    cp "$f" "$n" || return 1
+    packs="$packs $n"
+  done
+  export TRAIN_PACK="${packs# }"
 fi
 if [ -n "${RESUME_FROM:-}" ]; then
   cp -r "$RESUME_FROM" /tmp/inputs/resume || return 1
