@@ -10,10 +10,12 @@ the other runs it with the parsed arguments and returns the exit status.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from collections.abc import Callable
 from dataclasses import MISSING, fields
 
+from banet.data import SPLITS
 from banet.model import PRECISIONS, UNetConfig
 from banet.train import HELP, TrainConfig
 
@@ -181,7 +183,7 @@ def _add_calibrate(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data", required=True, metavar="DIR", help="dataset made by `banet generate`")
     p.add_argument(
         "--split",
-        choices=("train", "val", "all"),
+        choices=SPLITS,
         default="train",
         help="which of its samples to read (default: train, the split the weights learned on)",
     )
@@ -413,6 +415,48 @@ def _run_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_score(p: argparse.ArgumentParser) -> None:
+    p.add_argument("weights", nargs="+", help="weights files or training checkpoints to score")
+    p.add_argument("--data", required=True, help="dataset made by `banet generate`")
+    p.add_argument(
+        "--split", choices=SPLITS, default="val", help="which of its samples (default: val)"
+    )
+    p.add_argument("--limit", type=int, default=None, help="score only the first N samples")
+    p.add_argument("--device", choices=("cpu", "cuda"), default="cpu", help="network device")
+    p.add_argument("--precision", choices=PRECISIONS, default="auto", help=_PRECISION_HELP)
+    p.add_argument("--symmetric", action="store_true", help=_SYMMETRIC_HELP)
+    p.add_argument("--batch-size", type=int, default=8, help="items per network call")
+    p.add_argument("--threshold", type=float, default=0.5, help="probability counted attached")
+
+
+def _run_score(args: argparse.Namespace) -> int:
+    from banet.score import format_paired, format_scores, load_split, score_weights
+
+    for w in args.weights:
+        if not os.path.isfile(w):
+            raise FileNotFoundError(f"weights: no file {w}")
+    inputs, labels = load_split(args.data, args.split, args.limit)
+    print(f"banet score: {len(inputs)} {args.split} samples of {args.data}")
+    first = None
+    for w in args.weights:
+        s = score_weights(
+            w,
+            inputs,
+            labels,
+            device=args.device,
+            precision=args.precision,
+            symmetric=args.symmetric,
+            batch_size=args.batch_size,
+            threshold=args.threshold,
+        )
+        print(format_scores(s), flush=True)
+        if first is None:
+            first = s
+        else:
+            print(format_paired(s, first), flush=True)
+    return 0
+
+
 def _add_bench(p: argparse.ArgumentParser) -> None:
     p.add_argument("--weights", default=None, help="weights or checkpoint (default: shipped)")
     p.add_argument(
@@ -567,6 +611,11 @@ SUBCOMMANDS: dict[
         "a dataset as its draws and solutions (a few KB a sample; `banet unpack` rebuilds it)",
         _add_pack,
         _run_pack,
+    ),
+    "score": (
+        "median grid DSC and TPR of weight files on a dataset split, to choose among checkpoints",
+        _add_score,
+        _run_score,
     ),
     "phantoms": (
         "Table II: the paper's phantom experiment in simulation (DSC, TPR, AVE, AVE Same)",

@@ -71,6 +71,27 @@ def test_prediction_matches(tmp_path, tissue):
     np.testing.assert_allclose(probs[0], probs[1], atol=2e-3)
 
 
+def test_float32_scores_match(tmp_path, tissue):
+    """`banet score --device cuda --precision fp32` (how a GPU run's candidates are chosen)
+    gives the CPU's float32 scores."""
+    from banet.score import score_weights
+
+    mesh, attached = tissue
+    torch.manual_seed(0)
+    save_weights(UNet(UNetConfig()), tmp_path / "w.pt")
+    visible = mesh.surface_mask() & ~attached
+    disp = np.where(visible[:, None], 0.01, 0.0) * np.ones((1, 3), dtype=np.float32)
+    x = torch.from_numpy(voxelize(mesh, disp.astype(np.float32), visible)).half()
+    x = torch.stack([x, x.flip(-1)])
+    y = torch.rand(2, 1, 64, 64, 64, generator=torch.Generator().manual_seed(1)) > 0.7
+    cpu, cuda = (
+        score_weights(tmp_path / "w.pt", x, y, device=d, precision="fp32") for d in ("cpu", "cuda")
+    )
+    np.testing.assert_allclose(cpu.dsc, cuda.dsc, atol=2e-3)
+    np.testing.assert_allclose(cpu.tpr, cuda.tpr, atol=2e-3)
+    assert torch.backends.cudnn.allow_tf32  # restored afterwards (torch's default)
+
+
 def test_symmetric_prediction_matches(tmp_path, tissue):
     mesh, attached = tissue
     torch.manual_seed(1)

@@ -63,6 +63,15 @@ state "train: $EPOCHS epochs, at most $MINUTES minutes"
 python3 -m banet.cli train --data $TRAIN --out $RUN --device $DEV --preload --num-workers 8 \
   --no-deterministic --epochs ${EPOCHS:-40} --max-minutes $MINUTES --no-progress $RESUME ${TRAIN_ARGS:-} > $P/train.txt 2>&1 || state "train exited $?"
 cp $RUN/log.csv $P/ 2>/dev/null
+# The candidates in float32 on the whole validation split (the shipped weights first, so that
+# each later line compares with them sample by sample); SCORE=0: not.
+if [ "${SCORE:-1}" != 0 ]; then
+  state "score"
+  cands=$(for f in banet/weights/banet_default.pt $RUN/best.pt $RUN/ema_best.pt $RUN/ema_last.pt; do [ -f $f ] && echo $f; done)
+  # shellcheck disable=SC2086
+  python3 -m banet.cli score $cands --data $TRAIN --device $DEV --precision fp32 \
+    --batch-size 16 > $P/score.txt 2>&1 || state "score exited $?"
+fi
 if [ "${NUM_TEST:-380}" != 0 ]; then
   state "evaluate"
   python3 -m banet.cli evaluate --test $DATA/test --weights $RUN/best.pt --out $P/eval --device $DEV \
