@@ -297,9 +297,9 @@ def _add_pack(p: argparse.ArgumentParser) -> None:
         "--shards",
         metavar="START:STOP",
         default=":",
-        help="pack only these shards (Python slice indices, STOP excluded), as a part that "
-        "`banet unpack` appends after the parts before it; for transfers with a size limit "
-        "(default: all)",
+        help="pack only shards START to STOP - 1 (either may be left out: from the first, to "
+        "the last), as a part that `banet unpack` appends after the parts before it; for "
+        "transfers with a size limit (default: all)",
     )
 
 
@@ -334,6 +334,7 @@ def _add_unpack(p: argparse.ArgumentParser) -> None:
 def _run_unpack(args: argparse.Namespace) -> int:
     from banet.packs import format_unpack, unpack_dataset
 
+    summary = None
     for pack in args.pack:
         summary = unpack_dataset(
             pack, args.out, workers=args.workers, progress=not args.no_progress
@@ -347,6 +348,13 @@ def _run_unpack(args: argparse.Namespace) -> int:
                 f"train/validation split)",
                 file=sys.stderr,
             )
+    if summary is not None and summary.shards < summary.total_shards:
+        print(
+            f"banet unpack: warning: {args.out} holds {summary.shards} of the dataset's "
+            f"{summary.total_shards} shards: the parts after shard {summary.shards - 1} are "
+            f"missing",
+            file=sys.stderr,
+        )
     return 0
 
 

@@ -104,6 +104,11 @@ class UnpackSummary:
     dropped: int
     """Tissue did not replay and simulating it again failed."""
     seconds: float
+    shards: int = 0
+    """Shards in the output folder now."""
+    total_shards: int = 0
+    """Shards of the whole dataset the pack came from (more than `shards` while parts are
+    missing)."""
 
 
 @dataclass(frozen=True)
@@ -114,6 +119,8 @@ class Pack:
     manifest: Manifest
     first_shard: int
     shards: list[list[dict[str, np.ndarray]]]
+    total_shards: int
+    """Shards of the whole dataset when it was packed (parts after this one hold the rest)."""
 
 
 def parse_shard_range(text: str) -> tuple[int, int | None]:
@@ -343,7 +350,10 @@ def pack_dataset(
             f"shards: expected a range within the dataset's {len(manifest.shards)} shards, got "
             f"{first}:{stop}"
         )
+    total = len(manifest.shards)
     manifest.shards = manifest.shards[:stop]
+    if sum(s.count for s in manifest.shards[first:]) == 0:
+        raise ValueError(f"shards: {first}:{stop} of {data} hold no sample to pack")
     tissue = SampleConfig.from_dict(manifest.config).tissue
     start = time.perf_counter()
     records: list[dict[str, np.ndarray]] = []
@@ -356,7 +366,12 @@ def pack_dataset(
             records.extend(shard)
             bar.update(len(shard))
     bar.close()
-    header = {"pack_version": PACK_VERSION, "manifest": asdict(manifest), "first_shard": first}
+    header = {
+        "pack_version": PACK_VERSION,
+        "manifest": asdict(manifest),
+        "first_shard": first,
+        "total_shards": total,
+    }
     text = json.dumps(header)
     atomic_savez(out, header=np.frombuffer(text.encode(), np.uint8), **_encode(records))
     return PackSummary(
@@ -403,8 +418,9 @@ def read_pack(path: str | os.PathLike) -> Pack:
         manifest = Manifest(**raw)
         SampleConfig.from_dict(manifest.config)
         first = int(head.get("first_shard", 0))
-        if not 0 <= first < len(manifest.shards):
-            raise ValueError(f"first shard {first} of {len(manifest.shards)}")
+        total = int(head.get("total_shards", len(manifest.shards)))
+        if not 0 <= first < len(manifest.shards) <= total:
+            raise ValueError(f"shards {first} to {len(manifest.shards) - 1} of {total}")
         missing = [
             n for n in (*_RECORD_COLUMNS, *(f"{r}.lengths" for r in _RAGGED)) if n not in columns
         ]
@@ -417,7 +433,7 @@ def read_pack(path: str | os.PathLike) -> Pack:
     except (KeyError, TypeError, AttributeError, ValueError) as exc:
         raise ValueError(f"pack: {path} is not a valid pack ({exc})") from None
     bounds = np.cumsum([0] + [s.count for s in part])
-    return Pack(manifest, first, [records[a:b] for a, b in itertools.pairwise(bounds)])
+    return Pack(manifest, first, [records[a:b] for a, b in itertools.pairwise(bounds)], total)
 
 
 def _unpack_shard(args: tuple[str, dict, int, list[dict]]) -> tuple[str, int, dict[str, int]]:
@@ -518,7 +534,13 @@ def unpack_dataset(
                 total[key] += value
             bar.update(info.count)
     bar.close()
-    return UnpackSummary(manifest.count, seconds=time.perf_counter() - start, **total)
+    return UnpackSummary(
+        manifest.count,
+        seconds=time.perf_counter() - start,
+        shards=len(manifest.shards),
+        total_shards=source.total_shards,
+        **total,
+    )
 
 
 def format_unpack(summary: UnpackSummary) -> str:

@@ -135,6 +135,7 @@ def test_parts_unpack_in_order_into_the_whole_dataset(dataset, packed, tmp_path)
     assert pack_dataset(dataset, one, progress=False, shards=(0, 1)).samples == 2
     assert pack_dataset(dataset, two, progress=False, shards=(1, None)).samples == 2
     assert read_pack(two).first_shard == 1 and len(read_pack(two).shards) == 1
+    assert read_pack(one).total_shards == read_pack(two).total_shards == 2
     with pytest.raises(ValueError, match=r"holds shards 1 to 1 .* only 0 before them"):
         unpack_dataset(two, tmp_path / "wrong", progress=False)
     whole, parts = tmp_path / "whole", tmp_path / "parts"
@@ -227,7 +228,11 @@ def test_cli_pack_and_unpack(dataset, tmp_path, capsys):
     for part, shards in zip(parts, (":1", "1:"), strict=True):
         assert main(["pack", str(dataset), "--out", part, "--shards", shards, "--no-progress"]) == 0
     assert "packed 2 samples of 1 shards" in capsys.readouterr().out
+    assert main(["unpack", parts[0], "--out", str(tmp_path / "f"), "--no-progress"]) == 0
+    assert "holds 1 of the dataset's 2 shards: the parts after shard 0" in capsys.readouterr().err
     assert main(["unpack", *parts, "--out", str(tmp_path / "f"), "--no-progress"]) == 0
+    assert "warning" not in capsys.readouterr().err
+    assert main(["unpack", *parts, "--out", str(tmp_path / "g"), "--no-progress"]) == 0
     out = capsys.readouterr().out.splitlines()
     assert out[0].startswith(f"{parts[0]}: samples: 2 in the dataset")
     assert out[1].startswith(f"{parts[1]}: samples: 4 in the dataset")

@@ -89,7 +89,7 @@ def test_float32_scores_match(tmp_path, tissue):
     )
     np.testing.assert_allclose(cpu.dsc, cuda.dsc, atol=2e-3)
     np.testing.assert_allclose(cpu.tpr, cuda.tpr, atol=2e-3)
-    assert torch.backends.cudnn.allow_tf32  # restored afterwards (torch's default)
+    assert torch.backends.cudnn.allow_tf32 == tf32  # restored afterwards
 
 
 def test_symmetric_prediction_matches(tmp_path, tissue):

@@ -6,7 +6,7 @@
 # GPU machine rebuilds in about a minute instead of simulating it for eight. Then the CPU ==
 # CUDA tests (CUDA_TESTS=0: not) and a wait like wait.sh (WAIT_SECONDS).
 source "$(dirname "$0")/common.sh"
-[ -n "${TRAIN_PACK:-}" ] || { echo "TRAIN_PACK: expected a pack file (or its parts), got nothing"; exit 1; }
+[ "$(wc -w <<< "${TRAIN_PACK:-}")" -gt 0 ] || { echo "TRAIN_PACK: expected a pack file (or its parts), got nothing"; exit 1; }
 for f in $TRAIN_PACK; do
   [ -f "$f" ] || { echo "TRAIN_PACK: expected pack files, '$f' is not one"; exit 1; }
 done
