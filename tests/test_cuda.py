@@ -84,6 +84,7 @@ def test_float32_scores_match(tmp_path, tissue):
     x = torch.from_numpy(voxelize(mesh, disp.astype(np.float32), visible)).half()
     x = torch.stack([x, x.flip(-1)])
     y = torch.rand(2, 1, 64, 64, 64, generator=torch.Generator().manual_seed(1)) > 0.7
+    tf32 = torch.backends.cudnn.allow_tf32
     cpu, cuda = (
         score_weights(tmp_path / "w.pt", x, y, device=d, precision="fp32") for d in ("cpu", "cuda")
     )
