@@ -7,4 +7,4 @@ cp $RUN/log.csv /tmp/pipe/ 2>/dev/null
 tar czf "$OUT/pipe.tgz" -C /tmp pipe 2>/dev/null
 cat /tmp/pipe/state 2>/dev/null
 tail -3 /tmp/pipe/train.txt 2>/dev/null
-cat /tmp/pipe/score.txt 2>/dev/null
+cat /tmp/pipe/score.txt 2>/dev/null || true
