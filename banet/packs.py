@@ -343,21 +343,20 @@ def pack_dataset(
     manifest = Manifest.load(data)
     if manifest.count == 0:
         raise ValueError(f"data: {data} has no finished sample to pack")
-    first, stop = shards
-    stop = len(manifest.shards) if stop is None else stop
-    if not 0 <= first < stop <= len(manifest.shards):
-        raise ValueError(
-            f"shards: expected a range within the dataset's {len(manifest.shards)} shards, got "
-            f"{first}:{stop}"
-        )
     total = len(manifest.shards)
+    first, stop = shards
+    stop = total if stop is None else stop
+    if not 0 <= first < stop <= total:
+        raise ValueError(
+            f"shards: expected a range within the dataset's {total} shards, got {first}:{stop}"
+        )
     manifest.shards = manifest.shards[:stop]
-    if sum(s.count for s in manifest.shards[first:]) == 0:
+    part = manifest.shards[first:]
+    if sum(s.count for s in part) == 0:
         raise ValueError(f"shards: {first}:{stop} of {data} hold no sample to pack")
     tissue = SampleConfig.from_dict(manifest.config).tissue
     start = time.perf_counter()
     records: list[dict[str, np.ndarray]] = []
-    part = manifest.shards[first:]
     bar = tqdm(total=sum(s.count for s in part), unit="sample", desc="pack", disable=not progress)
     with task_pool(workers) as pool:
         futures = [pool.submit(_pack_shard, (data, s, manifest.seed, tissue)) for s in part]
@@ -519,7 +518,7 @@ def unpack_dataset(
     done = part - sum(info.count for info, _ in todo)
     bar = tqdm(total=part, initial=done, unit="sample", desc="unpack", disable=not progress)
     tasks = [
-        (_unpack_shard, (str(out / info.file), source.manifest.config, manifest.seed, recs))
+        (_unpack_shard, (str(out / info.file), source.manifest.config, source.manifest.seed, recs))
         for info, recs in todo
     ]
     with task_pool(workers) as pool:

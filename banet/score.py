@@ -44,10 +44,10 @@ def load_split(
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """(inputs as float16, labels as bool) of the first `limit` items of `split`, stacked:
     about 2.4 MB an item, held once for all the weight files."""
-    ds = open_dataset(data, split)
-    n = len(ds) if limit is None else min(limit, len(ds))
     if limit is not None and limit < 1:
         raise ValueError(f"limit: expected at least 1, got {limit}")
+    ds = open_dataset(data, split)
+    n = len(ds) if limit is None else min(limit, len(ds))
     if n < 1:
         raise ValueError(f"data: the {split} split of {data} holds no samples")
     first = ds[0]
