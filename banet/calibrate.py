@@ -13,10 +13,13 @@ network's later layers learned the statistics of dropped-out inputs).
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Iterable
 
 import torch
 from torch import nn
+
+from banet.model import strict_float32
 
 
 def batchnorm_layers(net: nn.Module) -> list[nn.modules.batchnorm._BatchNorm]:
@@ -48,10 +51,10 @@ def recalibrate_batchnorm(
     Each batch's mean and variance count equally (PyTorch's ``momentum=None``). ``dropout``:
     the network's dropout on, as in training (default), or off. Dropout draws from a generator
     seeded with ``seed`` (the caller's random state is left as it was). ``amp``: the autocast
-    dtype of the forward passes (as in training), None for float32. ``net`` keeps its
-    weights, its momentum settings and its train/eval mode. Returns the number of items seen;
-    raises ``ValueError`` (statistics unchanged) if ``net`` has no BatchNorm or ``inputs`` is
-    empty.
+    dtype of the forward passes (as in training), None for float32 (TF32 off on CUDA).
+    ``net`` keeps its weights, its momentum settings and its train/eval mode. Returns the
+    number of items seen; raises ``ValueError`` (statistics unchanged) if ``net`` has no
+    BatchNorm or ``inputs`` is empty.
     """
     layers = batchnorm_layers(net)
     if not layers:
@@ -72,8 +75,10 @@ def recalibrate_batchnorm(
     cuda = []
     if device.type == "cuda":
         cuda = [torch.cuda.current_device() if device.index is None else device.index]
+    # float32 statistics are estimated in float32 on a GPU too (not TF32), as they will be used
+    precision = strict_float32() if amp is None else contextlib.nullcontext()
     try:
-        with torch.random.fork_rng(devices=cuda):
+        with torch.random.fork_rng(devices=cuda), precision:
             torch.manual_seed(seed)
             for x in inputs:
                 x = x.to(device, torch.float32)

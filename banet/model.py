@@ -13,6 +13,7 @@ convolution gives one logit channel.
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import functools
 import io
@@ -253,6 +254,19 @@ def cpu_has_fast_bf16() -> bool:
         return bool(torch.cpu._is_amx_tile_supported() or torch.cpu._is_avx512_bf16_supported())
     except AttributeError:  # private helpers missing in some torch builds: be conservative
         return False
+
+
+@contextlib.contextmanager
+def strict_float32():
+    """Within the block, float32 convolutions and matmuls on CUDA are float32, not cuDNN's and
+    cuBLAS's default TF32 (10-bit mantissa), so GPU results match the CPU's float32 path; the
+    previous settings are restored afterwards. No effect on CPU work."""
+    saved = torch.backends.cudnn.allow_tf32, torch.backends.cuda.matmul.allow_tf32
+    torch.backends.cudnn.allow_tf32 = torch.backends.cuda.matmul.allow_tf32 = False
+    try:
+        yield
+    finally:
+        torch.backends.cudnn.allow_tf32, torch.backends.cuda.matmul.allow_tf32 = saved
 
 
 def _check_device(device: str | torch.device) -> torch.device:

@@ -17,7 +17,7 @@ import torch
 
 from banet.data import open_dataset
 from banet.metrics import Summary, confusion_counts, dice_from_counts, summarize, tpr_from_counts
-from banet.model import load_weights, optimize_for_inference
+from banet.model import load_weights, optimize_for_inference, strict_float32
 from banet.symmetry import symmetric_probabilities
 
 
@@ -85,18 +85,12 @@ def score_weights(
         )
     net = optimize_for_inference(model, device, precision)
     counts = []
-    tf32 = torch.backends.cudnn.allow_tf32, torch.backends.cuda.matmul.allow_tf32
-    try:
-        # float32 on a GPU is scored as float32, not as cuDNN's default TF32 convolutions
-        torch.backends.cudnn.allow_tf32 = torch.backends.cuda.matmul.allow_tf32 = False
-        with torch.inference_mode():
-            for i in range(0, len(inputs), batch_size):
-                x = inputs[i : i + batch_size].to(device, torch.float32)
-                prob = symmetric_probabilities(net, x) if symmetric else torch.sigmoid(net(x))
-                pred = (prob >= threshold).cpu().numpy()
-                counts.append(confusion_counts(pred, labels[i : i + batch_size].numpy()))
-    finally:
-        torch.backends.cudnn.allow_tf32, torch.backends.cuda.matmul.allow_tf32 = tf32
+    with strict_float32(), torch.inference_mode():
+        for i in range(0, len(inputs), batch_size):
+            x = inputs[i : i + batch_size].to(device, torch.float32)
+            prob = symmetric_probabilities(net, x) if symmetric else torch.sigmoid(net(x))
+            pred = (prob >= threshold).cpu().numpy()
+            counts.append(confusion_counts(pred, labels[i : i + batch_size].numpy()))
     tp, fp, fn = (np.concatenate(c) for c in zip(*counts, strict=True))
     return WeightScores(
         str(weights),

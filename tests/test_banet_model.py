@@ -22,6 +22,7 @@ from banet.model import (
     load_weights,
     optimize_for_inference,
     save_weights,
+    strict_float32,
     weights_nbytes,
 )
 from banet.synthetic import SyntheticBlobs
@@ -311,3 +312,16 @@ def test_benchmark_script_runs(capsys):
     assert out.count("| 4-8-16:1-1-1 |") == 3
     assert bench.main([*args, "--mode", "train", "--batch", "2", "--paths", "fp32"]) == 0
     assert "train-fp32" in capsys.readouterr().out
+
+
+def test_strict_float32_turns_tf32_off_within_and_restores_it_after_an_error():
+    before = torch.backends.cudnn.allow_tf32, torch.backends.cuda.matmul.allow_tf32
+    torch.backends.cudnn.allow_tf32 = torch.backends.cuda.matmul.allow_tf32 = True
+    try:
+        with pytest.raises(RuntimeError, match="inside"), strict_float32():
+            assert not torch.backends.cudnn.allow_tf32
+            assert not torch.backends.cuda.matmul.allow_tf32
+            raise RuntimeError("inside")
+        assert torch.backends.cudnn.allow_tf32 and torch.backends.cuda.matmul.allow_tf32
+    finally:
+        torch.backends.cudnn.allow_tf32, torch.backends.cuda.matmul.allow_tf32 = before

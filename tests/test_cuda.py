@@ -132,8 +132,9 @@ def test_batchnorm_calibration_matches_and_keeps_the_cuda_random_state():
     for net in nets:
         recalibrate_batchnorm(net, x, dropout=False)
     for a, b in zip(*(batchnorm_layers(n) for n in nets), strict=True):
-        # cuDNN's TF32 convolutions (PyTorch's default) differ from the CPU by up to 3e-4 here
-        torch.testing.assert_close(a.running_var, b.running_var.cpu(), rtol=2e-3, atol=1e-4)
+        # float32 calibration turns cuDNN's default TF32 off (which was up to 3e-4 off here)
+        torch.testing.assert_close(a.running_var, b.running_var.cpu(), rtol=1e-4, atol=1e-5)
+    assert torch.backends.cudnn.allow_tf32  # PyTorch's default, restored afterwards
     state = torch.cuda.get_rng_state()
     recalibrate_batchnorm(nets[1], x, seed=3)
     assert torch.equal(torch.cuda.get_rng_state(), state)

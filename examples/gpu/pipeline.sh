@@ -64,10 +64,19 @@ python3 -m banet.cli train --data $TRAIN --out $RUN --device $DEV --preload --nu
   --no-deterministic --epochs ${EPOCHS:-40} --max-minutes $MINUTES --no-progress $RESUME ${TRAIN_ARGS:-} > $P/train.txt 2>&1 || state "train exited $?"
 cp $RUN/log.csv $P/ 2>/dev/null
 # The candidates in float32 on the whole validation split (the shipped weights first, so that
-# each later line compares with them sample by sample); SCORE=0: not.
+# each later line compares with them sample by sample), each also with its BatchNorm statistics
+# estimated again in float32 (`banet calibrate`, *_f32.pt): the trainer estimates them under
+# bf16 autocast, which misfit float32 inference by up to 0.03 of median DSC on 2026-12-21.
+# SCORE=0: not.
 if [ "${SCORE:-1}" != 0 ]; then
+  state "calibrate"
+  for f in best ema_best ema_last; do
+    [ -f $RUN/$f.pt ] || continue
+    python3 -m banet.cli calibrate --weights $RUN/$f.pt --data $TRAIN --device $DEV \
+      --out $RUN/${f}_f32.pt >> $P/calibrate.txt 2>&1 || state "calibrate $f exited $?"
+  done
   state "score"
-  cands=$(for f in banet/weights/banet_default.pt $RUN/best.pt $RUN/ema_best.pt $RUN/ema_last.pt; do [ -f $f ] && echo $f; done)
+  cands=$(for f in banet/weights/banet_default.pt $RUN/{best,ema_best,ema_last}{,_f32}.pt; do [ -f $f ] && echo $f; done)
   # shellcheck disable=SC2086
   python3 -m banet.cli score $cands --data $TRAIN --device $DEV --precision fp32 \
     --batch-size 16 > $P/score.txt 2>&1 || state "score exited $?"
