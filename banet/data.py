@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from torch.utils.data import Dataset
+from torch.utils.data import DataLoader, Dataset, Subset
 
 from banet.shards import Manifest, ShardReader
 
@@ -97,3 +97,33 @@ def material_of(raw: dict):
 def open_dataset(path: str | os.PathLike, split: str = "all") -> ShardedDataset:
     """The `split` of the dataset under `path`."""
     return ShardedDataset(path, split)
+
+
+def stack_dataset(
+    dataset: Dataset,
+    count: int | None = None,
+    *,
+    device: str | torch.device = "cpu",
+    num_workers: int = 0,
+    progress=None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The inputs (float16) and labels (uint8) of the first `count` items of `dataset` (all by
+    default), each stacked into one tensor on `device`: about 2.4 MB an item at 64^3, read once
+    where a run would otherwise decode every item on every pass. `progress` wraps the batch
+    iterator (say a tqdm) if given."""
+    n = len(dataset) if count is None else min(count, len(dataset))
+    if n < 1:
+        raise ValueError("dataset: holds no items to stack")
+    dev = torch.device(device)
+    first = dataset[0]
+    x = torch.empty((n, *first["input"].shape), dtype=torch.float16, device=dev)
+    y = torch.empty((n, *first["label"].shape), dtype=torch.uint8, device=dev)
+    part = dataset if n == len(dataset) else Subset(dataset, range(n))
+    loader = DataLoader(part, batch_size=64, num_workers=num_workers, pin_memory=dev.type == "cuda")
+    i = 0
+    for batch in loader if progress is None else progress(loader):
+        b = len(batch["input"])
+        x[i : i + b] = batch["input"].to(dev, torch.float16)
+        y[i : i + b] = batch["label"].to(dev, torch.uint8)
+        i += b
+    return x, y

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from banet.data import open_dataset
+from banet.data import open_dataset, stack_dataset
 from banet.metrics import Summary, confusion_counts, dice_from_counts, summarize, tpr_from_counts
 from banet.model import load_weights, optimize_for_inference, strict_float32
 from banet.symmetry import symmetric_probabilities
@@ -47,16 +47,10 @@ def load_split(
     if limit is not None and limit < 1:
         raise ValueError(f"limit: expected at least 1, got {limit}")
     ds = open_dataset(data, split)
-    n = len(ds) if limit is None else min(limit, len(ds))
-    if n < 1:
+    if len(ds) < 1:
         raise ValueError(f"data: the {split} split of {data} holds no samples")
-    first = ds[0]
-    x = torch.empty((n, *first["input"].shape), dtype=torch.float16)
-    y = torch.empty((n, *first["label"].shape), dtype=torch.bool)
-    for i in range(n):
-        item = ds[i]
-        x[i], y[i] = item["input"].to(torch.float16), item["label"].bool()
-    return x, y
+    x, y = stack_dataset(ds, limit)
+    return x, y.bool()
 
 
 def score_weights(

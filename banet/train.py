@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import functools
 import io
 import json
 import math
@@ -41,6 +42,7 @@ from torch.utils.data import DataLoader, Dataset
 
 from banet.augment import CorrespondenceNoise, NoiseConfig
 from banet.calibrate import calibration_batches, recalibrate_batchnorm
+from banet.data import stack_dataset
 from banet.losses import DiceBCELoss
 from banet.metrics import dice_from_counts, summarize, tpr_from_counts
 from banet.model import UNet, UNetConfig, load_weights, save_weights
@@ -215,23 +217,13 @@ class _Preloaded:
     """A dataset's inputs (float16) and labels (uint8) held in one tensor each on the device."""
 
     def __init__(self, dataset: Dataset, trainer: Trainer, tqdm) -> None:
-        n = len(dataset)
-        first = dataset[0]
-        dev = trainer.device
-        self.x = torch.empty((n, *first["input"].shape), dtype=torch.float16, device=dev)
-        self.y = torch.empty((n, *first["label"].shape), dtype=torch.uint8, device=dev)
-        loader = DataLoader(
+        bar = functools.partial(tqdm, desc="preload", disable=not trainer.progress, leave=False)
+        self.x, self.y = stack_dataset(
             dataset,
-            batch_size=64,
+            device=trainer.device,
             num_workers=trainer.config.num_workers,
-            pin_memory=dev.type == "cuda",
+            progress=bar,
         )
-        i = 0
-        for batch in tqdm(loader, desc="preload", disable=not trainer.progress, leave=False):
-            b = len(batch["input"])
-            self.x[i : i + b] = batch["input"].to(dev, torch.float16)
-            self.y[i : i + b] = batch["label"].to(dev, torch.uint8)
-            i += b
 
     def batches(self, batches: list[list[int]]):
         for idx in batches:

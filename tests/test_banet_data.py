@@ -4,13 +4,15 @@ import dataclasses
 
 import numpy as np
 import pytest
+import torch
 from small_samples import SMALL
 
 import banet.generate as gen
-from banet.data import open_dataset, split_positions
+from banet.data import open_dataset, split_positions, stack_dataset
 from banet.grid import GridSpec
 from banet.samples import SampleConfig, SampleFailed, make_sample, sample_rng
 from banet.shards import Manifest, ShardReader, encode_shard
+from banet.synthetic import SyntheticBlobs
 from dissect_env.tissue import TetMesh
 
 
@@ -198,3 +200,16 @@ def test_bad_arguments(tmp_path):
         SampleConfig(attachment_side="top")
     with pytest.raises(FileNotFoundError, match="manifest"):
         open_dataset(tmp_path / "nothing")
+
+
+def test_stack_dataset_holds_the_first_items_in_order_as_float16_and_uint8():
+    ds = SyntheticBlobs(5, size=16, seed=3)
+    x, y = stack_dataset(ds, 3)
+    assert (x.dtype, y.dtype, x.shape[0], y.shape[0]) == (torch.float16, torch.uint8, 3, 3)
+    for i in range(3):
+        assert torch.equal(x[i], ds[i]["input"].to(torch.float16))
+        assert torch.equal(y[i], ds[i]["label"].to(torch.uint8))
+    assert stack_dataset(ds)[0].shape[0] == 5  # all by default, count capped at the length
+    assert stack_dataset(ds, 99)[0].shape[0] == 5
+    with pytest.raises(ValueError, match="no items"):
+        stack_dataset(SyntheticBlobs(5, size=16), 0)
