@@ -388,6 +388,7 @@ def _add_evaluate(p: argparse.ArgumentParser) -> None:
     p.add_argument("--device", choices=("cpu", "cuda"), default="cpu", help="network device")
     p.add_argument("--precision", choices=PRECISIONS, default="auto", help=_PRECISION_HELP)
     p.add_argument("--symmetric", action="store_true", help=_SYMMETRIC_HELP)
+    p.add_argument("--threshold", type=float, default=0.5, help="probability counted attached")
     p.add_argument("--workers", type=int, default=1, help="processes for the re-simulations")
     p.add_argument("--limit", type=int, default=None, help="evaluate only the first N samples")
     p.add_argument("--figure-samples", type=int, default=3, help="columns of fig4.png (0: none)")
@@ -403,6 +404,7 @@ def _run_evaluate(args: argparse.Namespace) -> int:
         device=args.device,
         precision=args.precision,
         symmetric=args.symmetric,
+        threshold=args.threshold,
         workers=args.workers,
         limit=args.limit,
         progress=not args.no_progress,

@@ -130,12 +130,15 @@ def evaluate(
     symmetric: bool = False,
     progress: bool = True,
 ) -> list[SampleScores]:
-    """Scores of every test sample (the first `limit` if given); `precision` and `symmetric`
+    """Scores of every test sample (the first `limit` if given): a node or cell counts as
+    predicted attached at a probability of at least `threshold`; `precision` and `symmetric`
     as in `AttachmentPredictor.from_pretrained`."""
     from tqdm import tqdm
 
     from banet.predict import AttachmentPredictor
 
+    if not 0.0 < threshold < 1.0:
+        raise ValueError(f"threshold: expected a probability in (0, 1), got {threshold}")
     predictor = AttachmentPredictor.from_pretrained(
         weights, device=device, precision=precision, symmetric=symmetric
     )

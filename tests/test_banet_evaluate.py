@@ -73,3 +73,18 @@ def test_cli_evaluate_writes_figure(scored, tmp_path):
     )
     assert code == 0
     assert (tmp_path / "table1.md").is_file() and (tmp_path / "fig4.png").stat().st_size > 10_000
+    bad = ["evaluate", "--test", str(root / "test"), "--weights", str(root / "w.pt")]
+    assert main([*bad, "--threshold", "1.5", "--out", str(tmp_path / "bad")]) == 2
+
+
+def test_a_lower_threshold_predicts_a_superset(scored):
+    root, _ = scored
+    low, high = (
+        evaluate(root / "test", root / "w.pt", limit=2, threshold=t, progress=False)
+        for t in (0.01, 0.99)
+    )
+    for a, b in zip(low, high, strict=True):
+        assert a.tpr["Test"] >= b.tpr["Test"]
+        assert a.dsc["Same"] == b.dsc["Same"] == 1.0  # the baselines do not depend on it
+    with pytest.raises(ValueError, match="threshold"):
+        evaluate(root / "test", root / "w.pt", limit=1, threshold=1.0, progress=False)
