@@ -24,7 +24,7 @@ import numpy as np
 
 from banet.data import material_of, open_dataset
 from banet.grid import GridSpec
-from banet.metrics import dice_score, true_positive_rate
+from banet.metrics import check_threshold, dice_score, true_positive_rate
 from banet.voxelize import label_grid
 from dissect_env.fileio import atomic_write_text
 from dissect_env.sim import Material, StaticSolver, displacement_grasp
@@ -137,8 +137,7 @@ def evaluate(
 
     from banet.predict import AttachmentPredictor
 
-    if not 0.0 < threshold < 1.0:
-        raise ValueError(f"threshold: expected a probability in (0, 1), got {threshold}")
+    check_threshold(threshold)
     predictor = AttachmentPredictor.from_pretrained(
         weights, device=device, precision=precision, symmetric=symmetric
     )

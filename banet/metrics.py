@@ -17,6 +17,7 @@ import numpy as np
 __all__ = [
     "Summary",
     "binarize",
+    "check_threshold",
     "confusion_counts",
     "dice_from_counts",
     "dice_score",
@@ -31,6 +32,14 @@ def binarize(prob: np.ndarray, threshold: float = 0.5) -> np.ndarray:
     if not 0.0 <= threshold <= 1.0:
         raise ValueError(f"threshold must be in [0, 1], got {threshold}")
     return np.asarray(prob) > threshold
+
+
+def check_threshold(threshold: float) -> float:
+    """`threshold` if it is a probability in (0, 1) at or above which a cell counts as
+    predicted attached (0 or 1 would make every or no cell attached), else a ValueError."""
+    if not 0.0 < threshold < 1.0:
+        raise ValueError(f"threshold: expected a probability in (0, 1), got {threshold}")
+    return threshold
 
 
 def _as_bool_batch(a: np.ndarray, name: str) -> np.ndarray:

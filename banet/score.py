@@ -16,7 +16,14 @@ import numpy as np
 import torch
 
 from banet.data import open_dataset, stack_dataset
-from banet.metrics import Summary, confusion_counts, dice_from_counts, summarize, tpr_from_counts
+from banet.metrics import (
+    Summary,
+    check_threshold,
+    confusion_counts,
+    dice_from_counts,
+    summarize,
+    tpr_from_counts,
+)
 from banet.model import load_weights, optimize_for_inference, strict_float32
 from banet.symmetry import symmetric_probabilities
 
@@ -66,8 +73,7 @@ def score_weights(
     """Scores of one weights file (or training checkpoint) on stacked inputs and labels."""
     if batch_size < 1:
         raise ValueError(f"batch_size: expected at least 1, got {batch_size}")
-    if not 0.0 < threshold < 1.0:
-        raise ValueError(f"threshold: expected a probability in (0, 1), got {threshold}")
+    check_threshold(threshold)
     if len(inputs) != len(labels):
         raise ValueError(f"inputs and labels: {len(inputs)} against {len(labels)} items")
     start = time.perf_counter()
