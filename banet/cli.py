@@ -540,14 +540,8 @@ def _add_phantoms(p: argparse.ArgumentParser) -> None:
 
 
 def _run_phantoms(args: argparse.Namespace) -> int:
-    from banet.phantom_experiment import (
-        ExperimentConfig,
-        markdown_report,
-        quick_config,
-        run_experiment,
-        runtime_summary,
-        write_outputs,
-    )
+    from banet.phantom_experiment import ExperimentConfig, quick_config, run_experiment
+    from banet.phantom_report import markdown_report, runtime_summary, write_outputs
 
     if args.workers < 1:
         raise ValueError(f"--workers must be >= 1, got {args.workers}")

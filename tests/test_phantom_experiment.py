@@ -10,7 +10,6 @@ import pytest
 from banet.cli import main
 from banet.phantom_experiment import (
     PHANTOM_NAMES,
-    ROWS,
     ExperimentConfig,
     Group,
     Sensor,
@@ -21,6 +20,7 @@ from banet.phantom_experiment import (
     quick_config,
     reality_bcs,
 )
+from banet.phantom_report import ROWS, csv_text, rest_summary, table_rows
 from dissect_env.sim import StaticSolver
 from dissect_env.tissue.phantoms import PHANTOMS
 
@@ -247,9 +247,9 @@ def test_interrupted_run_resumes_to_the_same_table(tmp_path, monkeypatch):
     resumed = pe.run_experiment(cfg, out=tmp_path / "b", log=logs.append, **kw)
     assert calls == ["circle-c0-flat", "circle-c0-predeformed"]  # only the missing group
     assert resumed.reused == 1 and any("reusing 1 of 2" in t for t in logs)
-    assert pe.csv_text(resumed) == pe.csv_text(whole)
-    assert pe.table_rows(resumed, "oracle") == pe.table_rows(whole, "oracle")
-    assert pe.rest_summary(resumed) == pe.rest_summary(whole)
+    assert csv_text(resumed) == csv_text(whole)
+    assert table_rows(resumed, "oracle") == table_rows(whole, "oracle")
+    assert rest_summary(resumed) == rest_summary(whole)
     # A changed setting invalidates the cache (and says which); unchanged ones are reused.
     calls.clear()
     logs.clear()
