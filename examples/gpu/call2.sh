@@ -9,7 +9,12 @@
 # (default 590) are nearly up; BENCH=none none of them.
 source "$(dirname "$0")/common.sh"
 T_CALL=$(date +%s)
-python3 .warp-b/install.py || exit 1
+# Run again after clang.sh (Warp installed by an earlier call 2 of this machine), it only benchmarks.
+if [ -f /tmp/warp/site/warp/bin/warp.so ]; then
+  log "Warp already installed"
+else
+  python3 .warp-b/install.py || exit 1
+fi
 # .warp-b, .warp-c and the repository pass 64 MiB since 2026-12-21: carry .warp-c with the next
 # call instead (`bash examples/gpu/clang.sh`) when this one is refused.
 [ -f .warp-c/warp-clang.so.xz ] && { bash "$(dirname "$0")/clang.sh" || exit 1; }
