@@ -9,6 +9,7 @@ weights, ``--random-weights`` times an untrained network of the default architec
 
 from __future__ import annotations
 
+import contextlib
 import statistics
 import time
 
@@ -35,18 +36,14 @@ def run_bench(
 
     if threads:
         torch.set_num_threads(threads)
-    if random_weights:
-        import tempfile
-        from pathlib import Path
+    with contextlib.ExitStack() as stack:
+        if random_weights:
+            from banet.model import random_weights_file
 
-        from banet.model import UNet, UNetConfig, save_weights
-
-        torch.manual_seed(seed)
-        weights = str(Path(tempfile.mkdtemp()) / "random.pt")
-        save_weights(UNet(UNetConfig()), weights)
-    predictor = AttachmentPredictor.from_pretrained(
-        weights, device=device, precision=precision, symmetric=symmetric
-    )
+            weights = stack.enter_context(random_weights_file(seed))
+        predictor = AttachmentPredictor.from_pretrained(
+            weights, device=device, precision=precision, symmetric=symmetric
+        )
     rng = np.random.default_rng(seed)
     mesh = generate_tissue(rng=rng)
     visible = sample_region(mesh, 0.4, rng, bounds=VISIBLE_BOUNDS)

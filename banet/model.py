@@ -18,6 +18,8 @@ import copy
 import functools
 import io
 import os
+import tempfile
+from collections.abc import Iterator
 from dataclasses import asdict, dataclass
 
 import torch
@@ -37,6 +39,7 @@ __all__ = [
     "load_weights",
     "num_parameters",
     "optimize_for_inference",
+    "random_weights_file",
     "resolve_precision",
     "save_weights",
     "weights_nbytes",
@@ -397,6 +400,21 @@ def load_weights(path: str | os.PathLike, device: str = "cpu") -> tuple[UNet, di
     model = UNet(UNetConfig.from_dict(cfg))
     model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in state.items()})
     return model.to(device).eval(), extra
+
+
+@contextlib.contextmanager
+def random_weights_file(seed: int = 0, config: UNetConfig | None = None) -> Iterator[str]:
+    """The path of an untrained network (``config``, default `UNetConfig()`, initialised from
+    ``seed``) saved in a temporary folder that is removed on exit: what ``--random-weights``
+    runs load, also in worker processes, without leaving a file behind. The caller's torch
+    random state is left as it was."""
+    with tempfile.TemporaryDirectory(prefix="banet-random-") as folder:
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            model = UNet(config or UNetConfig())
+        path = os.path.join(folder, "random.pt")
+        save_weights(model, path)
+        yield path
 
 
 def num_parameters(model: nn.Module) -> int:

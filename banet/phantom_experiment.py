@@ -86,12 +86,12 @@ the tables and figures from all; ``--fresh`` reuses none. The tables, CSVs and f
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
 import multiprocessing as mp
 import os
-import tempfile
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
@@ -873,29 +873,6 @@ def _figure_payload(
 _WORKER: dict = {}
 
 
-def make_predictor(weights, random_weights: bool, device: str, seed: int = 0):
-    """The BA-Net predictor: `weights` (a file), the shipped weights (None), or, with
-    `random_weights`, an untrained default network (numbers are then meaningless)."""
-    from banet.predict import AttachmentPredictor
-
-    if random_weights and weights is not None:
-        raise ValueError("weights: give either a weights file or random_weights, not both")
-    if random_weights:
-        weights = _random_weights_file(seed)
-    return AttachmentPredictor.from_pretrained(weights, device=device), weights
-
-
-def _random_weights_file(seed: int) -> str:
-    import torch
-
-    from banet.model import UNet, UNetConfig, save_weights
-
-    torch.manual_seed(seed)
-    path = Path(tempfile.mkdtemp(prefix="banet-random-")) / "random.pt"
-    save_weights(UNet(UNetConfig()), path)
-    return str(path)
-
-
 def _init_worker(weights: str, device: str, threads: int) -> None:
     import torch
 
@@ -1013,37 +990,42 @@ def run_experiment(
                 save_group_part(group_path(cache, groups[i], m), part)
             parts[i, m] = decode_part(*encode_part(part))  # the form a reload gives
 
-    path = None
+    path = None if weights is None else str(weights)
     used = 1
-    if todo:
-        predictor, path = make_predictor(
-            None if weights is None else str(weights), random_weights, device, cfg.seed
-        )
-        used = min(workers, len(todo))
-        bar = tqdm(total=len(todo), desc="phantoms", disable=not progress)
-        if used == 1:
-            for i, g, run_modes in todo:
-                finished(i, run_group(g, cfg, predictor, run_modes, device), run_modes)
-                bar.update()
-        else:
-            from banet.predict import shipped_weights_path
+    with contextlib.ExitStack() as stack:
+        if todo and random_weights:
+            from banet.model import random_weights_file
 
-            path = str(shipped_weights_path()) if path is None else path
-            threads = max(1, (os.cpu_count() or 1) // used)
-            tasks = [(i, g, cfg, run_modes, device) for i, g, run_modes in todo]
-            # A worker whose set-up raises breaks the executor: every pending task then raises
-            # BrokenProcessPool (the worker's traceback is on stderr) instead of hanging.
-            with ProcessPoolExecutor(
-                used, mp.get_context("spawn"), _init_worker, (path, device, threads)
-            ) as pool:
-                try:
-                    for future in as_completed([pool.submit(_group_task, t) for t in tasks]):
-                        finished(*future.result())
-                        bar.update()
-                except BaseException:
-                    pool.shutdown(wait=False, cancel_futures=True)  # not the other groups too
-                    raise
-        bar.close()
+            path = stack.enter_context(random_weights_file(cfg.seed))
+        if todo:
+            from banet.predict import AttachmentPredictor
+
+            predictor = AttachmentPredictor.from_pretrained(path, device=device)
+            used = min(workers, len(todo))
+            bar = tqdm(total=len(todo), desc="phantoms", disable=not progress)
+            if used == 1:
+                for i, g, run_modes in todo:
+                    finished(i, run_group(g, cfg, predictor, run_modes, device), run_modes)
+                    bar.update()
+            else:
+                from banet.predict import shipped_weights_path
+
+                path = str(shipped_weights_path()) if path is None else path
+                threads = max(1, (os.cpu_count() or 1) // used)
+                tasks = [(i, g, cfg, run_modes, device) for i, g, run_modes in todo]
+                # A worker whose set-up raises breaks the executor: every pending task then raises
+                # BrokenProcessPool (the worker's traceback is on stderr) instead of hanging.
+                with ProcessPoolExecutor(
+                    used, mp.get_context("spawn"), _init_worker, (path, device, threads)
+                ) as pool:
+                    try:
+                        for future in as_completed([pool.submit(_group_task, t) for t in tasks]):
+                            finished(*future.result())
+                            bar.update()
+                    except BaseException:
+                        pool.shutdown(wait=False, cancel_futures=True)  # not the other groups too
+                        raise
+            bar.close()
     results = [merge_group_parts(g, [parts[i, m] for m in modes]) for i, g in enumerate(groups)]
     if random_weights:
         label = "random (untrained)"

@@ -20,7 +20,6 @@ network in its place, which shows the plumbing, not BA-Net's merit.
 from __future__ import annotations
 
 import argparse
-import tempfile
 import time
 from pathlib import Path
 
@@ -33,14 +32,10 @@ def _predictor(args):
     from banet.predict import AttachmentPredictor
 
     if args.random_weights:
-        import torch
+        from banet.model import UNetConfig, random_weights_file
 
-        from banet.model import UNet, UNetConfig, save_weights
-
-        torch.manual_seed(args.seed)
-        path = Path(tempfile.mkdtemp()) / "untrained.pt"
-        save_weights(UNet(UNetConfig(widths=(4, 8, 8, 8, 8))), path)
-        return AttachmentPredictor.from_pretrained(path, device=args.device)
+        with random_weights_file(args.seed, UNetConfig(widths=(4, 8, 8, 8, 8))) as path:
+            return AttachmentPredictor.from_pretrained(path, device=args.device)
     return AttachmentPredictor.from_pretrained(args.weights, device=args.device)
 
 

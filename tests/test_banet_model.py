@@ -21,6 +21,7 @@ from banet.model import (
     fuse_batchnorm,
     load_weights,
     optimize_for_inference,
+    random_weights_file,
     save_weights,
     strict_float32,
     weights_nbytes,
@@ -160,6 +161,21 @@ def test_save_and_load_weights(tmp_path):
     (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
     with pytest.raises(Exception):  # noqa: B017 - torch raises its own unpickling error
         load_weights(tmp_path / "junk.pt")
+
+
+def test_random_weights_file_is_seeded_and_removed_on_exit(tmp_path, monkeypatch):
+    monkeypatch.setattr("tempfile.tempdir", str(tmp_path))
+    torch.manual_seed(5)
+    outer = torch.get_rng_state()
+    with random_weights_file(3, SMALL) as a, random_weights_file(3, SMALL) as b:
+        assert torch.equal(torch.get_rng_state(), outer)  # the caller's random state is kept
+        wa, wb = load_weights(a)[0].state_dict(), load_weights(b)[0].state_dict()
+        assert load_weights(a)[0].config == SMALL and a != b
+        assert all(torch.equal(wa[k], wb[k]) for k in wa)  # same seed, same network
+        with random_weights_file(4, SMALL) as c:
+            wc = load_weights(c)[0].state_dict()
+        assert not all(torch.equal(wa[k], wc[k]) for k in wa)
+    assert list(tmp_path.iterdir()) == []  # nothing left behind
 
 
 # ---- loss ------------------------------------------------------------------------------------

@@ -224,6 +224,9 @@ def _tiny():
 def test_interrupted_run_resumes_to_the_same_table(tmp_path, monkeypatch):
     import banet.phantom_experiment as pe
 
+    temp = tmp_path / "temp"  # where the random network's file goes, and from where it must go
+    temp.mkdir()
+    monkeypatch.setattr("tempfile.tempdir", str(temp))
     cfg = _tiny()
     kw = {"random_weights": True, "mode": "oracle", "progress": False}
     whole = pe.run_experiment(cfg, out=tmp_path / "a", **kw)
@@ -261,6 +264,7 @@ def test_interrupted_run_resumes_to_the_same_table(tmp_path, monkeypatch):
     assert calls == [] and again.reused == 2
     pe.run_experiment(cfg.replace(seed=1), out=tmp_path / "b", fresh=True, **kw)
     assert calls == ["circle-c0-flat", "circle-c0-predeformed"]
+    assert list(temp.iterdir()) == []  # no random network left behind, the interrupted run's too
 
 
 def test_fingerprint_covers_what_a_group_depends_on():
