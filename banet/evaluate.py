@@ -24,7 +24,7 @@ import numpy as np
 
 from banet.data import material_of, open_dataset
 from banet.grid import GridSpec
-from banet.metrics import check_threshold, dice_score, true_positive_rate
+from banet.metrics import check_threshold, dice_score, median_iqr_text, true_positive_rate
 from banet.voxelize import label_grid
 from dissect_env.fileio import atomic_write_text
 from dissect_env.sim import Material, StaticSolver, displacement_grasp
@@ -175,15 +175,6 @@ def evaluate(
         )
 
 
-def _stat(values: list[float], fmt: str) -> str:
-    v = np.asarray(values, dtype=np.float64)
-    v = v[np.isfinite(v)]
-    if v.size == 0:
-        return "n/a"
-    q = np.percentile(v, [50, 25, 75])
-    return f"{q[0]:{fmt}} ({q[1]:{fmt}}-{q[2]:{fmt}})"
-
-
 PAPER_TABLE_I = {
     "Zero": ("0.00 (0.00-0.00)", "0 (0-0)", "27.0 (13.4-52.0)"),
     "All": ("0.42 (0.31-0.55)", "93 (84-100)", "6.7 (2.5-12.4)"),
@@ -199,10 +190,10 @@ def table_rows(scores: list[SampleScores]) -> dict[str, dict[str, str]]:
     rows = {}
     for row, subset, key in [(c, scores, c) for c in CONFIGS] + [("TestV", low_vis, "Test")]:
         rows[row] = {
-            "DSC": _stat([s.dsc[key] for s in subset], ".2f"),
-            "TPR [%]": _stat([100 * s.tpr[key] for s in subset], ".0f"),
-            "AVE [mm]": _stat([s.ave[key] for s in subset], ".1f"),
-            "MVE [mm]": _stat([s.mve[key] for s in subset], ".1f"),
+            "DSC": median_iqr_text([s.dsc[key] for s in subset], ".2f"),
+            "TPR [%]": median_iqr_text([100 * s.tpr[key] for s in subset], ".0f"),
+            "AVE [mm]": median_iqr_text([s.ave[key] for s in subset], ".1f"),
+            "MVE [mm]": median_iqr_text([s.mve[key] for s in subset], ".1f"),
             "n": str(len(subset)),
             "failed solves": str(sum(not np.isfinite(s.ave[key]) for s in subset)),
         }

@@ -15,6 +15,7 @@ import numpy as np
 from banet.data import open_dataset
 from banet.generate import dataset_statistics
 from banet.grid import GridSpec
+from banet.metrics import median_iqr_text
 from banet.shards import Manifest
 from dissect_env.tissue.mesh import TetMesh
 
@@ -35,8 +36,7 @@ def dataset_report(path: str | os.PathLike) -> str:
         newton.append(int(s["newton_iterations"]))
 
     def q(values, scale=1.0, fmt=".1f"):
-        a = np.percentile(np.asarray(values) * scale, [50, 25, 75])
-        return f"{a[0]:{fmt}} ({a[1]:{fmt}}-{a[2]:{fmt}})"
+        return median_iqr_text(values, fmt, scale)
 
     lines = [
         f"dataset {path}: {manifest.count} samples in {len(manifest.shards)} shards, "

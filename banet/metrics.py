@@ -21,6 +21,8 @@ __all__ = [
     "confusion_counts",
     "dice_from_counts",
     "dice_score",
+    "finite_values",
+    "median_iqr_text",
     "summarize",
     "tpr_from_counts",
     "true_positive_rate",
@@ -120,3 +122,20 @@ def summarize(values: np.ndarray) -> Summary:
         raise ValueError("values must be finite (got NaN or inf)")
     q25, med, q75 = np.percentile(v, [25.0, 50.0, 75.0])
     return Summary(float(med), float(q25), float(q75), float(v.mean()), int(v.size))
+
+
+def finite_values(values, scale: float = 1.0) -> np.ndarray:
+    """The values that are numbers (None, NaN and inf left out), times ``scale``, in float64:
+    what the tables summarise, so that a failed solve's missing AVE drops out of its column."""
+    v = np.asarray([x for x in values if x is not None], dtype=np.float64).ravel() * scale
+    return v[np.isfinite(v)]
+
+
+def median_iqr_text(values, fmt: str, scale: float = 1.0) -> str:
+    """A table cell "median (25th-75th percentile)" of the finite values (`finite_values`),
+    each in format ``fmt``; "n/a" when there is none (Tables I and II)."""
+    v = finite_values(values, scale)
+    if v.size == 0:
+        return "n/a"
+    q = np.percentile(v, [50, 25, 75])
+    return f"{q[0]:{fmt}} ({q[1]:{fmt}}-{q[2]:{fmt}})"

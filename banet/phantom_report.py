@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
+from banet.metrics import finite_values, median_iqr_text
 from banet.phantom_experiment import (
     CSV_FIELDS,
     ExperimentConfig,
@@ -62,18 +63,8 @@ def _row_filter(row: str):
     return lambda r: r["start"] == "predeformed"
 
 
-def _stat(values, fmt: str, scale: float = 1.0) -> str:
-    v = np.asarray([x for x in values if x is not None], dtype=np.float64) * scale
-    v = v[np.isfinite(v)]
-    if v.size == 0:
-        return "n/a"
-    q = np.percentile(v, [50, 25, 75])
-    return f"{q[0]:{fmt}} ({q[1]:{fmt}}-{q[2]:{fmt}})"
-
-
 def _median(values, scale: float = 1.0) -> float:
-    v = np.asarray([x for x in values if x is not None], dtype=np.float64) * scale
-    v = v[np.isfinite(v)]
+    v = finite_values(values, scale)
     return float(np.median(v)) if v.size else float("nan")
 
 
@@ -85,25 +76,27 @@ def table_rows(result: ExperimentResult, mode: str) -> dict[str, dict[str, str]]
         sel = [r for r in recs if _row_filter(row)(r)]
         scored = [r for r in sel if "dsc" in r]
         rows[row] = {
-            "DSC": _stat([r["dsc"] for r in scored], ".2f"),
-            "TPR [%]": _stat([r["tpr"] for r in scored], ".1f", 100.0),
-            "AVE [mm]": _stat([r.get("ave_mm") for r in scored], ".1f"),
-            "AVE Same [mm]": _stat([r.get("ave_same_mm") for r in scored], ".1f"),
+            "DSC": median_iqr_text([r["dsc"] for r in scored], ".2f"),
+            "TPR [%]": median_iqr_text([r["tpr"] for r in scored], ".1f", 100.0),
+            "AVE [mm]": median_iqr_text([r.get("ave_mm") for r in scored], ".1f"),
+            "AVE Same [mm]": median_iqr_text([r.get("ave_same_mm") for r in scored], ".1f"),
             "#samples": str(len(scored)),
             "lifts failed": str(sum(r["status"] == "reality_not_converged" for r in sel)),
             "not reached": str(sum(r["status"] == "not_reached" for r in sel)),
             "twin failed": str(sum(r["status"] == "twin_not_converged" for r in sel)),
-            "contact as attached [%]": _stat(
+            "contact as attached [%]": median_iqr_text(
                 [r.get("contact_as_attached") for r in scored], ".0f", 100.0
             ),
-            "corr. error [mm]": _stat([r.get("corr_error_mm") for r in scored], ".1f"),
-            "visible [%]": _stat([r.get("visible_fraction") for r in scored], ".0f", 100.0),
+            "corr. error [mm]": median_iqr_text([r.get("corr_error_mm") for r in scored], ".1f"),
+            "visible [%]": median_iqr_text(
+                [r.get("visible_fraction") for r in scored], ".0f", 100.0
+            ),
         }
     inter = [r for r in result.intersections if r["mode"] == mode and "dsc" in r]
     rows["Grasp"] = {
-        "DSC": _stat([r["dsc"] for r in inter], ".2f"),
-        "TPR [%]": _stat([r["tpr"] for r in inter], ".1f", 100.0),
-        "AVE [mm]": _stat([r.get("ave_mm") for r in inter], ".1f"),
+        "DSC": median_iqr_text([r["dsc"] for r in inter], ".2f"),
+        "TPR [%]": median_iqr_text([r["tpr"] for r in inter], ".1f", 100.0),
+        "AVE [mm]": median_iqr_text([r.get("ave_mm") for r in inter], ".1f"),
         "AVE Same [mm]": "-",
         "#samples": str(len(inter)),
         "lifts failed": "-",

@@ -12,6 +12,8 @@ from banet.metrics import (
     binarize,
     confusion_counts,
     dice_score,
+    finite_values,
+    median_iqr_text,
     summarize,
     true_positive_rate,
 )
@@ -292,6 +294,14 @@ def test_summary():
         summarize([1.0, np.nan])
     with pytest.raises(ValueError, match="at least one"):
         summarize([])
+
+
+def test_table_cell_leaves_out_what_is_not_a_number():
+    values = [4.0, None, 1.0, np.nan, 3.0, np.inf, 2.0]  # a failed solve has no AVE
+    assert finite_values(values, 10.0).tolist() == [40.0, 10.0, 30.0, 20.0]
+    assert median_iqr_text(values, ".2f") == "2.50 (1.75-3.25)"
+    assert median_iqr_text(values, ".0f", 100.0) == "250 (175-325)"
+    assert median_iqr_text([None, np.nan], ".1f") == "n/a"
 
 
 # ---- synthetic data --------------------------------------------------------------------------
