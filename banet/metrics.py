@@ -30,10 +30,8 @@ __all__ = [
 
 
 def binarize(prob: np.ndarray, threshold: float = 0.5) -> np.ndarray:
-    """Probabilities -> bool grid (``prob > threshold``)."""
-    if not 0.0 <= threshold <= 1.0:
-        raise ValueError(f"threshold must be in [0, 1], got {threshold}")
-    return np.asarray(prob) > threshold
+    """Probabilities -> bool grid (``prob >= threshold``, the rule of every prediction path)."""
+    return np.asarray(prob) >= check_threshold(threshold)
 
 
 def check_threshold(threshold: float) -> float:

@@ -99,7 +99,7 @@ from pathlib import Path
 
 import numpy as np
 
-from banet.metrics import dice_score, true_positive_rate
+from banet.metrics import check_threshold, dice_score, true_positive_rate
 from banet.voxelize import label_grid
 from dissect_env.fileio import atomic_savez
 from dissect_env.sim import BoundaryConditions, Material, Obstacle, StaticSolver, displacement_grasp
@@ -192,8 +192,7 @@ class ExperimentConfig:
         for name in ("reality_model", "twin_model"):
             if getattr(self, name) not in MODELS:
                 raise ValueError(f"{name}: expected one of {MODELS}, got {getattr(self, name)!r}")
-        if not 0.0 <= self.threshold <= 1.0:
-            raise ValueError(f"threshold: expected a probability in [0, 1], got {self.threshold}")
+        check_threshold(self.threshold)
         if len(self.port) != 3 or not all(math.isfinite(float(v)) for v in self.port):
             raise ValueError(f"port: expected 3 finite coordinates (m), got {self.port!r}")
         if not isinstance(self.seed, int) or self.seed < 0:

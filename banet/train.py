@@ -174,7 +174,7 @@ HELP = {
     "final_div_factor": "final learning rate = initial learning rate / final_div_factor",
     "dice_smooth": "soft Dice smoothing term (voxels)",
     "output_prior": "initial probability of every voxel (head bias = its log-odds; ~ label share)",
-    "threshold": "probability above which a cell counts as attached in the metrics",
+    "threshold": "probability at or above which a cell counts as attached in the metrics",
     "amp": "mixed precision: auto (on CUDA bf16 if supported, else fp16 + GradScaler; off on "
     "CPU), bf16 (also on a CPU with AMX or AVX512-BF16: 1.6x faster steps than float32 "
     "on this project's 2-core Xeon), fp16 (CUDA) or off",
@@ -406,7 +406,7 @@ class Trainer:
             b = x.shape[0]
             for k, v in self.loss_fn.terms(logits, y).items():
                 sums[k] += float(v) * b
-            pred = (logits > thr).flatten(1)
+            pred = (logits >= thr).flatten(1)
             lab = y.flatten(1) > 0.5
             tp.append((pred & lab).sum(1).cpu())
             fp.append((pred & ~lab).sum(1).cpu())

@@ -284,7 +284,10 @@ def test_metric_input_checks_and_binarize():
         dice_score(np.zeros((1, 4), bool), np.zeros((1, 5), bool))
     with pytest.raises(ValueError, match="batch"):
         dice_score(np.zeros(4, bool), np.zeros(4, bool))
-    assert binarize(np.array([0.2, 0.5, 0.51])).tolist() == [False, False, True]
+    assert binarize(np.array([0.2, 0.5, 0.51])).tolist() == [False, True, True]
+    for bad in (0.0, 1.0, 1.5):
+        with pytest.raises(ValueError, match="threshold"):
+            binarize(np.array([0.5]), bad)
 
 
 def test_summary():

@@ -180,6 +180,9 @@ def test_config_validation_names_the_field():
         ExperimentConfig(twin_model="rubber")
     with pytest.raises(ValueError, match="starts"):
         ExperimentConfig(starts=("upside-down",))
+    for bad in (0.0, 1.0):
+        with pytest.raises(ValueError, match="threshold"):
+            ExperimentConfig(threshold=bad)
 
 
 class _BottomPredictor:
