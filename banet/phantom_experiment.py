@@ -991,12 +991,12 @@ def run_experiment(
 
     path = None if weights is None else str(weights)
     used = 1
-    with contextlib.ExitStack() as stack:
-        if todo and random_weights:
-            from banet.model import random_weights_file
+    if todo:
+        with contextlib.ExitStack() as stack:
+            if random_weights:
+                from banet.model import random_weights_file
 
-            path = stack.enter_context(random_weights_file(cfg.seed))
-        if todo:
+                path = stack.enter_context(random_weights_file(cfg.seed))
             from banet.predict import AttachmentPredictor
 
             predictor = AttachmentPredictor.from_pretrained(path, device=device)
