@@ -586,6 +586,54 @@ def _run_phantoms(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_widen(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--weights", required=True, help="trained weights or checkpoint to widen")
+    p.add_argument(
+        "--widths",
+        required=True,
+        nargs="+",
+        type=int,
+        help="feature channels per level, finest first, each at least the trained width",
+    )
+    p.add_argument("--seed", type=int, default=0, help="draws the added channels (default: 0)")
+    p.add_argument("--out", required=True, metavar="FILE", help="widened weights file")
+
+
+def _run_widen(args: argparse.Namespace) -> int:
+    import hashlib
+    from pathlib import Path
+
+    import torch
+
+    from banet.model import load_weights, num_parameters, save_weights
+    from banet.widen import widen
+
+    if not Path(args.weights).is_file():
+        raise ValueError(f"--weights: {args.weights} is not a file")
+    net, extra = load_weights(args.weights)
+    wide = widen(net, tuple(args.widths), seed=args.seed)
+    # The check a user would make: the same logits on an input of the network's own grid size.
+    side = max(16, wide.config.min_size)
+    x = torch.randn(2, net.config.in_channels, side, side, side, generator=torch.Generator())
+    with torch.no_grad():
+        ref, out = net(x), wide(x)
+    rel = float((out - ref).abs().max() / ref.abs().max().clamp_min(1e-12))
+    extra["widened"] = {
+        "from": str(args.weights),
+        "from_sha256": hashlib.sha256(Path(args.weights).read_bytes()).hexdigest(),
+        "from_widths": list(net.config.widths),
+        "seed": args.seed,
+        "max_relative_logit_change": rel,
+    }
+    save_weights(wide, args.out, extra=extra)
+    print(
+        f"banet widen: widths {net.config.widths} -> {wide.config.widths}, parameters "
+        f"{num_parameters(net)} -> {num_parameters(wide)}; logits on a random {side}^3 batch "
+        f"change by at most {rel:.1e} of their largest; wrote {args.out}"
+    )
+    return 0
+
+
 SUBCOMMANDS: dict[
     str,
     tuple[str, Callable[[argparse.ArgumentParser], None], Callable[[argparse.Namespace], int]],
@@ -627,6 +675,11 @@ SUBCOMMANDS: dict[
         _run_phantoms,
     ),
     "train": ("train the BA-Net UNet (checkpoints, --resume, CSV log)", _add_train, _run_train),
+    "widen": (
+        "trained weights as a wider network computing the same, to warm-start a larger model",
+        _add_widen,
+        _run_widen,
+    ),
     "unpack": (
         "rebuild the dataset of a `banet pack` file (voxel grids and labels, no solves)",
         _add_unpack,
