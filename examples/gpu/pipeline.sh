@@ -5,7 +5,8 @@
 # Reads PIPE_DEADLINE (unix time by which training must end) and GEN_WORKERS; writes /tmp/pipe/
 # (logs, state) and $RUN (checkpoints); collect.sh copies what matters to $OUT in each call.
 # TRAIN_ARGS (for example "--lr 1e-2") are passed on to `banet train`, GEN_ARGS (for example
-# "--device cuda --batch-size 256") to the training set's `banet generate`.
+# "--device cuda --batch-size 256") to the training set's `banet generate`; WIDEN (below) trains a
+# wider network warm-started from the shipped one.
 source "$(dirname "$0")/common.sh"
 P=${PIPE:-/tmp/pipe}
 mkdir -p $P
@@ -54,8 +55,18 @@ if [ -n "${RESUME_FROM:-}" ] && [ -f "$RESUME_FROM/last.pt" ]; then
   RESUME=--resume
   state "resume $RESUME_FROM: epoch $(tail -1 $RUN/log.csv | cut -d, -f1) of $EPOCHS"
 else
+  # WIDEN="W0 W1 ...": a wider network, started from the shipped weights made that wide by
+  # `banet widen` (the same logits at the start), its widths and file added to TRAIN_ARGS.
+  if [ -n "${WIDEN:-}" ]; then
+    # shellcheck disable=SC2086  # WIDEN: one width per level
+    python3 -m banet.cli widen --weights banet/weights/banet_default.pt --widths $WIDEN \
+      --out $DATA/wide.pt >> $P/state 2>&1 || { state "failed: widen"; exit 1; }
+    TRAIN_ARGS="${TRAIN_ARGS:-} --widths $WIDEN --init-weights $DATA/wide.pt"
+  fi
   case " ${TRAIN_ARGS:-} " in *" --symmetries "*) PLAN_ARGS="${PLAN_ARGS:-} --symmetries" ;; esac
   case " ${TRAIN_ARGS:-} " in *" --ema-decay "*) PLAN_ARGS="${PLAN_ARGS:-} --ema" ;; esac
+  case " ${TRAIN_ARGS:-} " in *" --widths "*)
+    PLAN_ARGS="${PLAN_ARGS:-} --widths$(echo " $TRAIN_ARGS " | sed -E 's/.* --widths(( [0-9]+)+) .*/\1/')" ;; esac
   EPOCHS=$(python3 examples/gpu/plan_epochs.py --device $DEV --repeats ${PLAN_REPEATS:-12} ${PLAN_ARGS:-} --train $TRAIN --deadline $PIPE_DEADLINE 2>> $P/state)
 fi
 MINUTES=$(python3 -c "import time; print(round(max(1.0, ($PIPE_DEADLINE - time.time()) / 60), 2))")

@@ -2,8 +2,8 @@
 
 The one-cycle schedule is fixed by ``--epochs`` at the start, so a run cut off by
 ``--max-minutes`` never anneals; this sizes it instead. Times a few AdamW steps of the default
-model at batch 32 with the trainer's mixed precision, adds a third of a step per validation
-and BatchNorm-calibration batch, and prints the epoch count (details on stderr).
+model (or ``--widths``) at batch 32 with the trainer's mixed precision, adds a third of a step
+per validation and BatchNorm-calibration batch, and prints the epoch count (details on stderr).
 
     python examples/gpu/plan_epochs.py --train /tmp/banet-data/train --deadline 1765700000
 """
@@ -25,13 +25,19 @@ from banet.train import TrainConfig
 
 
 def step_seconds(
-    batch: int, device: str, repeats: int = 12, warmup: int = 4, symmetries: bool = False
+    batch: int,
+    device: str,
+    repeats: int = 12,
+    warmup: int = 4,
+    symmetries: bool = False,
+    cfg: UNetConfig | None = None,
 ) -> float:
-    """Median wall time of one training step of the default model as `banet train` runs it
-    (bf16 autocast and channels-last on CUDA; with `symmetries`, `banet train --symmetries`)."""
+    """Median wall time of one training step of ``cfg`` (default: the default model) as `banet
+    train` runs it (bf16 autocast and channels-last on CUDA; with `symmetries`, `banet train
+    --symmetries`)."""
     torch.backends.cudnn.benchmark = True
     sync = torch.cuda.synchronize if device == "cuda" else lambda: None
-    cfg = UNetConfig()
+    cfg = cfg or UNetConfig()
     fmt = torch.channels_last_3d if device == "cuda" else torch.contiguous_format
     model = UNet(cfg).to(device).train().to(memory_format=fmt)
     opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
@@ -68,6 +74,9 @@ def main() -> int:
     p.add_argument("--max-epochs", type=int, default=120)
     p.add_argument("--symmetries", action="store_true", help="time `banet train --symmetries`")
     p.add_argument(
+        "--widths", type=int, nargs="+", help="`banet train --widths` (default: the default model)"
+    )
+    p.add_argument(
         "--calibrate-samples",
         type=int,
         default=TrainConfig().calibrate_samples,
@@ -79,7 +88,8 @@ def main() -> int:
     args = p.parse_args()
     n = len(open_dataset(args.train))
     n_train, n_val = (len(split_positions(n, s)) for s in ("train", "val"))
-    step = step_seconds(args.batch, args.device, args.repeats, args.warmup, args.symmetries)
+    cfg = UNetConfig(widths=tuple(args.widths)) if args.widths else UNetConfig()
+    step = step_seconds(args.batch, args.device, args.repeats, args.warmup, args.symmetries, cfg)
     n_cal = min(args.calibrate_samples, n_train)
     forward = math.ceil(n_val / args.batch) + math.ceil(n_cal / args.batch)
     forward *= 2 if args.ema else 1
@@ -87,7 +97,8 @@ def main() -> int:
     budget = args.deadline - time.time() - args.startup
     epochs = max(args.min_epochs, min(args.max_epochs, int(args.safety * budget / epoch)))
     print(
-        f"plan: {n_train} train + {n_val} val samples, step {step * 1e3:.1f} ms, "
+        f"plan: widths {'-'.join(map(str, cfg.widths))}, {n_train} train + {n_val} val "
+        f"samples, step {step * 1e3:.1f} ms, "
         f"epoch ~{epoch:.1f} s, budget {budget:.0f} s -> {epochs} epochs",
         file=sys.stderr,
     )
