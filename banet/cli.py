@@ -612,20 +612,26 @@ def _run_widen(args: argparse.Namespace) -> int:
         raise ValueError(f"--weights: {args.weights} is not a file")
     net, extra = load_weights(args.weights)
     wide = widen(net, tuple(args.widths), seed=args.seed)
-    # The check a user would make: the same logits on an input of the network's own grid size.
+    # The check a user would make: the same logits on a random batch (a small grid: the
+    # mapping of channels does not depend on the grid's size).
     side = max(16, wide.config.min_size)
     x = torch.randn(2, net.config.in_channels, side, side, side, generator=torch.Generator())
     with torch.no_grad():
         ref, out = net(x), wide(x)
     rel = float((out - ref).abs().max() / ref.abs().max().clamp_min(1e-12))
-    extra["widened"] = {
+    if rel > 1e-4:
+        raise ValueError(f"the widened network's logits differ by {rel:.1e}; nothing written")
+    # The source's metadata (its training config, epoch, scores) describes the narrow network:
+    # kept under "widened", not as the wide file's own.
+    widened = {
         "from": str(args.weights),
         "from_sha256": hashlib.sha256(Path(args.weights).read_bytes()).hexdigest(),
         "from_widths": list(net.config.widths),
+        "from_extra": extra,
         "seed": args.seed,
         "max_relative_logit_change": rel,
     }
-    save_weights(wide, args.out, extra=extra)
+    save_weights(wide, args.out, extra={"widened": widened})
     print(
         f"banet widen: widths {net.config.widths} -> {wide.config.widths}, parameters "
         f"{num_parameters(net)} -> {num_parameters(wide)}; logits on a random {side}^3 batch "

@@ -25,8 +25,8 @@ def widened_config(config: UNetConfig, widths: tuple[int, ...]) -> UNetConfig:
     widths = tuple(int(w) for w in widths)
     if len(widths) != len(config.widths):
         raise ValueError(
-            f"widths must have one entry per level ({len(config.widths)}, as {config.widths}), "
-            f"got {widths}"
+            f"widths must have {len(config.widths)} entries, one per level of the trained "
+            f"{config.widths}, got {widths}"
         )
     narrower = [
         i for i, (new, old) in enumerate(zip(widths, config.widths, strict=True)) if new < old
@@ -80,15 +80,17 @@ def _copy_block(new: nn.Sequential, old: nn.Sequential, in_index: torch.Tensor) 
 def widen(model: UNet, widths: tuple[int, ...], seed: int = 0) -> UNet:
     """A `UNet` of ``widths`` (each at least ``model``'s) computing what ``model`` computes.
 
-    ``seed`` draws the added channels' incoming weights; ``model`` is left untouched. The
-    result is in eval mode; the added channels' BatchNorm statistics are the defaults (mean 0,
+    ``seed`` draws the added channels' incoming weights (on the CPU, then moved to ``model``'s
+    device and dtype); ``model`` and the caller's random state are left untouched. The result
+    is in eval mode; the added channels' BatchNorm statistics are the defaults (mean 0,
     variance 1), which do not matter until training gives them outgoing weights.
     """
     cfg = widened_config(model.config, widths)
     old_w = model.config.widths
+    ref = next(model.parameters())
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
-        wide = UNet(cfg)
+        wide = UNet(cfg).to(ref.device, ref.dtype)
     for new_block, old_block in zip(wide.enc, model.enc, strict=True):
         _copy_block(new_block, old_block, _prefix(old_block[0].in_channels))
     for level, (new_block, old_block) in enumerate(zip(wide.dec, model.dec, strict=True)):

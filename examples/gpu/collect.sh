@@ -1,11 +1,12 @@
 #!/usr/bin/env bash
 # Sourced at the end of calls 2-4: the pipeline's logs, weights and reports into $OUT.
-# A call brings back at most 8 files of 16 MiB, 64 MiB in all: CANDIDATES names the weights to
-# copy (all six by default, 5.6 MiB each for the default model; a wider network needs fewer) and
-# RESUME_FILES=0 leaves out what a later machine needs to resume (over 16 MiB a file beyond
-# about 2M parameters: a wider run is warm-started with --init-weights instead).
+# A call brings back at most 8 files of 16 MiB, 64 MiB in all, and the defaults here make 12
+# (the device tool names those left out): CANDIDATES names the weights to copy (all six by
+# default, 5.6 MiB each for the default model; a wider network needs fewer) and RESUME_FILES=0
+# leaves out what a later machine needs to resume (over 16 MiB a file beyond about 2M
+# parameters: a wider run is warm-started with --init-weights instead).
 for f in ${CANDIDATES:-best ema_best ema_last best_f32 ema_best_f32 ema_last_f32}; do
-  cp $RUN/$f.pt "$OUT/" 2>/dev/null
+  [ -f $RUN/$f.pt ] && cp $RUN/$f.pt "$OUT/" || echo "collect: no $RUN/$f.pt (yet)"
 done
 if [ "${RESUME_FILES:-1}" = 1 ]; then  # pipeline.sh's RESUME_FROM
   mkdir -p "$OUT/run" && cp $RUN/last.pt $RUN/last.optim-*.pt $RUN/config.json $RUN/log.csv "$OUT/run/" 2>/dev/null

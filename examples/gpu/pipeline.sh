@@ -48,6 +48,14 @@ cp $TRAIN/manifest.json $P/train_manifest.json
 # log.csv (collect.sh brings them back under $OUT/run): continue that run, whose epoch count
 # (and so its one-cycle schedule) is fixed by its config, on the regenerated (or unpacked)
 # training set.
+# One line, single spaces: TRAIN_ARGS may be written over several lines.
+TRAIN_ARGS=$(printf '%s' "${TRAIN_ARGS:-}" | tr -s '[:space:]' ' ')
+# WIDEN="W0 W1 ...": a wider network, started from the shipped weights made that wide by
+# `banet widen` (the same logits at the start); its widths and file go to TRAIN_ARGS, also when
+# resuming, whose checkpoint must match that config.
+[ -n "${WIDEN:-}" ] && TRAIN_ARGS="$TRAIN_ARGS --widths $WIDEN --init-weights $DATA/wide.pt"
+# flag_values --flag: the integers after --flag in TRAIN_ARGS (nothing if absent).
+flag_values() { echo " $TRAIN_ARGS " | sed -nE "s/.* $1(( [0-9]+)+) .*/\1/p"; }
 RESUME=
 if [ -n "${RESUME_FROM:-}" ] && [ -f "$RESUME_FROM/last.pt" ]; then
   mkdir -p $RUN && cp $RESUME_FROM/* $RUN/
@@ -55,24 +63,23 @@ if [ -n "${RESUME_FROM:-}" ] && [ -f "$RESUME_FROM/last.pt" ]; then
   RESUME=--resume
   state "resume $RESUME_FROM: epoch $(tail -1 $RUN/log.csv | cut -d, -f1) of $EPOCHS"
 else
-  # WIDEN="W0 W1 ...": a wider network, started from the shipped weights made that wide by
-  # `banet widen` (the same logits at the start), its widths and file added to TRAIN_ARGS.
   if [ -n "${WIDEN:-}" ]; then
     # shellcheck disable=SC2086  # WIDEN: one width per level
     python3 -m banet.cli widen --weights banet/weights/banet_default.pt --widths $WIDEN \
       --out $DATA/wide.pt >> $P/state 2>&1 || { state "failed: widen"; exit 1; }
-    TRAIN_ARGS="${TRAIN_ARGS:-} --widths $WIDEN --init-weights $DATA/wide.pt"
   fi
-  case " ${TRAIN_ARGS:-} " in *" --symmetries "*) PLAN_ARGS="${PLAN_ARGS:-} --symmetries" ;; esac
-  case " ${TRAIN_ARGS:-} " in *" --ema-decay "*) PLAN_ARGS="${PLAN_ARGS:-} --ema" ;; esac
-  case " ${TRAIN_ARGS:-} " in *" --widths "*)
-    PLAN_ARGS="${PLAN_ARGS:-} --widths$(echo " $TRAIN_ARGS " | sed -E 's/.* --widths(( [0-9]+)+) .*/\1/')" ;; esac
+  case " $TRAIN_ARGS " in *" --symmetries "*) PLAN_ARGS="${PLAN_ARGS:-} --symmetries" ;; esac
+  case " $TRAIN_ARGS " in *" --ema-decay "*) PLAN_ARGS="${PLAN_ARGS:-} --ema" ;; esac
+  for flag in --widths --convs; do  # plan_epochs.py times the architecture that will train
+    values=$(flag_values $flag)
+    [ -z "$values" ] || PLAN_ARGS="${PLAN_ARGS:-} $flag$values"
+  done
   EPOCHS=$(python3 examples/gpu/plan_epochs.py --device $DEV --repeats ${PLAN_REPEATS:-12} ${PLAN_ARGS:-} --train $TRAIN --deadline $PIPE_DEADLINE 2>> $P/state)
 fi
 MINUTES=$(python3 -c "import time; print(round(max(1.0, ($PIPE_DEADLINE - time.time()) / 60), 2))")
 state "train: $EPOCHS epochs, at most $MINUTES minutes"
 python3 -m banet.cli train --data $TRAIN --out $RUN --device $DEV --preload --num-workers 8 \
-  --no-deterministic --epochs ${EPOCHS:-40} --max-minutes $MINUTES --no-progress $RESUME ${TRAIN_ARGS:-} > $P/train.txt 2>&1 || state "train exited $?"
+  --no-deterministic --epochs ${EPOCHS:-40} --max-minutes $MINUTES --no-progress $RESUME $TRAIN_ARGS > $P/train.txt 2>&1 || state "train exited $?"
 cp $RUN/log.csv $P/ 2>/dev/null
 # The candidates in float32 on the whole validation split (the shipped weights first, so that
 # each later line compares with them sample by sample), each also with its BatchNorm statistics

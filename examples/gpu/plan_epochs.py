@@ -2,8 +2,9 @@
 
 The one-cycle schedule is fixed by ``--epochs`` at the start, so a run cut off by
 ``--max-minutes`` never anneals; this sizes it instead. Times a few AdamW steps of the default
-model (or ``--widths``) at batch 32 with the trainer's mixed precision, adds a third of a step
-per validation and BatchNorm-calibration batch, and prints the epoch count (details on stderr).
+model (or ``--widths``, ``--convs``) at batch 32 with the trainer's mixed precision, adds a third
+of a step per validation and BatchNorm-calibration batch, and prints the epoch count (details on
+stderr).
 
     python examples/gpu/plan_epochs.py --train /tmp/banet-data/train --deadline 1765700000
 """
@@ -74,7 +75,10 @@ def main() -> int:
     p.add_argument("--max-epochs", type=int, default=120)
     p.add_argument("--symmetries", action="store_true", help="time `banet train --symmetries`")
     p.add_argument(
-        "--widths", type=int, nargs="+", help="`banet train --widths` (default: the default model)"
+        "--widths", type=int, nargs="+", help="`banet train --widths` (default: the default's)"
+    )
+    p.add_argument(
+        "--convs", type=int, nargs="+", help="`banet train --convs` (default: the default's)"
     )
     p.add_argument(
         "--calibrate-samples",
@@ -88,7 +92,10 @@ def main() -> int:
     args = p.parse_args()
     n = len(open_dataset(args.train))
     n_train, n_val = (len(split_positions(n, s)) for s in ("train", "val"))
-    cfg = UNetConfig(widths=tuple(args.widths)) if args.widths else UNetConfig()
+    arch = {k: tuple(v) for k, v in (("widths", args.widths), ("convs", args.convs)) if v}
+    if "widths" in arch and "convs" not in arch:  # the default's convolutions at every level
+        arch["convs"] = (UNetConfig().convs[0],) * len(arch["widths"])
+    cfg = UNetConfig(**arch)
     step = step_seconds(args.batch, args.device, args.repeats, args.warmup, args.symmetries, cfg)
     n_cal = min(args.calibrate_samples, n_train)
     forward = math.ceil(n_val / args.batch) + math.ceil(n_cal / args.batch)
