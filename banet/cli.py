@@ -425,6 +425,32 @@ def _run_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_breakdown(p: argparse.ArgumentParser) -> None:
+    p.add_argument("samples", metavar="SAMPLES_CSV", help="samples.csv of `banet evaluate`")
+    p.add_argument(
+        "--config",
+        choices=("Test", "All", "Zero", "Same"),
+        default="Test",
+        help="which row of Table I to split (default: Test, the network)",
+    )
+    p.add_argument("--out", metavar="FILE", help="also write the tables to this markdown file")
+
+
+def _run_breakdown(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from banet.breakdown import breakdown_report, read_samples
+    from dissect_env.fileio import atomic_write_text
+
+    if not Path(args.samples).is_file():
+        raise ValueError(f"SAMPLES_CSV: {args.samples} is not a file")
+    text = breakdown_report(read_samples(args.samples), args.config)
+    print(text, end="")
+    if args.out:
+        atomic_write_text(args.out, text)
+    return 0
+
+
 def _add_score(p: argparse.ArgumentParser) -> None:
     p.add_argument("weights", nargs="+", help="weights files or training checkpoints to score")
     p.add_argument("--data", required=True, help="dataset made by `banet generate`")
@@ -653,6 +679,11 @@ SUBCOMMANDS: dict[
         "median latency of one whole prediction (voxelize, copy, UNet, inverse map)",
         _add_bench,
         _run_bench,
+    ),
+    "breakdown": (
+        "Table I's Test row split by visible part, attached share and grasp displacement",
+        _add_breakdown,
+        _run_breakdown,
     ),
     "calibrate": (
         "average the BatchNorm statistics of trained weights over many training batches",

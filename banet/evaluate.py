@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from banet.breakdown import breakdown_report, with_attached_share
 from banet.data import material_of, open_dataset
 from banet.grid import GridSpec
 from banet.metrics import check_threshold, dice_score, median_iqr_text, true_positive_rate
@@ -224,19 +225,30 @@ def markdown_report(scores: list[SampleScores], title: str = "BA-Net on the test
     return "\n".join(lines) + "\n"
 
 
+def sample_columns(scores: list[SampleScores]) -> dict[str, np.ndarray]:
+    """The per-sample scores as columns, named as in ``samples.csv``."""
+    cols = {
+        "index": np.array([s.index for s in scores]),
+        "visible_fraction": np.array([s.visible_fraction for s in scores]),
+        "grasp_displacement_mm": np.array([s.grasp_displacement for s in scores]),
+    }
+    for m in ("dsc", "tpr", "ave", "mve"):
+        for c in CONFIGS:
+            cols[f"{m}_{c}"] = np.array([getattr(s, m)[c] for s in scores], dtype=float)
+    return cols
+
+
 def write_report(scores: list[SampleScores], out: str | os.PathLike) -> Path:
-    """Write the markdown table and per-sample CSV under `out`; returns the table's path."""
+    """Write the markdown table, the per-sample CSV and the Test row by sample difficulty
+    (`banet.breakdown`, ``breakdown.md``) under `out`; returns the table's path."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out / "table1.md", markdown_report(scores))
-    header = ["index", "visible_fraction", "grasp_displacement_mm"] + [
-        f"{m}_{c}" for m in ("dsc", "tpr", "ave", "mve") for c in CONFIGS
-    ]
-    lines = [",".join(header)]
-    for s in scores:
-        vals = [s.index, f"{s.visible_fraction:.4f}", f"{s.grasp_displacement:.3f}"] + [
-            f"{getattr(s, m)[c]:.5g}" for m in ("dsc", "tpr", "ave", "mve") for c in CONFIGS
-        ]
-        lines.append(",".join(str(v) for v in vals))
+    cols = sample_columns(scores)
+    fmt = {"index": "d", "visible_fraction": ".4f", "grasp_displacement_mm": ".3f"}
+    lines = [",".join(cols)]
+    for i in range(len(scores)):
+        lines.append(",".join(f"{v[i]:{fmt.get(k, '.5g')}}" for k, v in cols.items()))
     atomic_write_text(out / "samples.csv", "\n".join(lines) + "\n")
+    atomic_write_text(out / "breakdown.md", breakdown_report(with_attached_share(cols)))
     return out / "table1.md"

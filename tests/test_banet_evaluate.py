@@ -5,6 +5,7 @@ import pytest
 import torch
 from small_samples import SMALL
 
+from banet.breakdown import read_samples
 from banet.evaluate import CONFIGS, evaluate, markdown_report, table_rows, write_report
 from banet.generate import generate
 from banet.model import UNet, UNetConfig, save_weights
@@ -49,6 +50,19 @@ def test_report_layout(scored, tmp_path):
     assert table.read_text() == text
     csv = (tmp_path / "samples.csv").read_text().splitlines()
     assert len(csv) == 1 + len(scores) and csv[0].startswith("index,visible_fraction")
+    first = scores[0]
+    assert csv[1].split(",")[:4] == [
+        str(first.index),
+        f"{first.visible_fraction:.4f}",
+        f"{first.grasp_displacement:.3f}",
+        f"{first.dsc['Zero']:.5g}",
+    ]
+    # The Test row by difficulty; the attached share recovered from All's scores (exact, as
+    # tests/test_banet_breakdown.py checks on grids) is a share of the lowest surface.
+    breakdown = (tmp_path / "breakdown.md").read_text()
+    assert f"### Test by sample difficulty ({len(scores)} samples)" in breakdown
+    cols = read_samples(tmp_path / "samples.csv")
+    assert np.all((cols["attached_share"] > 0) & (cols["attached_share"] <= 1))
 
 
 def test_cli_evaluate_writes_figure(scored, tmp_path):
