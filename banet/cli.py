@@ -626,12 +626,12 @@ def _add_widen(p: argparse.ArgumentParser) -> None:
 
 
 def _run_widen(args: argparse.Namespace) -> int:
-    import hashlib
     from pathlib import Path
 
     import torch
 
     from banet.model import load_weights, num_parameters, save_weights
+    from banet.shards import file_sha256
     from banet.widen import widen
 
     if not Path(args.weights).is_file():
@@ -651,7 +651,7 @@ def _run_widen(args: argparse.Namespace) -> int:
     # kept under "widened", not as the wide file's own.
     widened = {
         "from": str(args.weights),
-        "from_sha256": hashlib.sha256(Path(args.weights).read_bytes()).hexdigest(),
+        "from_sha256": file_sha256(args.weights),
         "from_widths": list(net.config.widths),
         "from_extra": extra,
         "seed": args.seed,
