@@ -78,7 +78,11 @@ def _bin_label(lo: float, hi: float, fmt: str) -> str:
 
 def breakdown_report(cols: dict[str, np.ndarray], config: str = "Test") -> str:
     """Markdown tables of ``config``'s DSC, TPR and AVE per bin of every factor in `BINS`."""
-    dsc, tpr, ave = (cols[f"{m}_{config}"] for m in ("dsc", "tpr", "ave"))
+    need = [f"{m}_{config}" for m in ("dsc", "tpr", "ave")] + [f.column for f in BINS]
+    missing = [k for k in need if k not in cols]
+    if missing:
+        raise ValueError(f"config {config!r}: the samples lack the columns {missing}")
+    dsc, tpr, ave = (cols[k] for k in need[:3])
     lines = [
         f"### {config} by sample difficulty ({len(dsc)} samples)",
         "",

@@ -70,6 +70,10 @@ def test_cli_reads_an_evaluate_csv_and_refuses_others(tmp_path, capsys):
     assert main(["breakdown", str(path), "--out", str(out)]) == 0
     printed = capsys.readouterr().out
     assert printed == out.read_text() and "| 40-100 | 1 | 0.70" in printed
+    partial = tmp_path / "partial.csv"  # Table I's columns but not the Same row's AVE
+    partial.write_text(path.read_text().replace("ave_Same", "other"))
+    assert main(["breakdown", str(partial), "--config", "Same"]) == 2
+    assert "config 'Same': the samples lack the columns ['ave_Same']" in capsys.readouterr().err
     bad = tmp_path / "bad.csv"
     bad.write_text("a,b\n1,2\n")
     assert main(["breakdown", str(bad)]) == 2
