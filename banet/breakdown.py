@@ -17,7 +17,7 @@ import numpy as np
 
 from banet.metrics import median_iqr_text
 
-__all__ = ["BINS", "attached_share", "breakdown_report", "read_samples", "with_attached_share"]
+__all__ = ["BINS", "attached_share", "breakdown_report", "read_samples"]
 
 
 @dataclass(frozen=True)
@@ -62,11 +62,7 @@ def read_samples(path: str | os.PathLike) -> dict[str, np.ndarray]:
     need = ("visible_fraction", "grasp_displacement_mm", "dsc_All", "tpr_All", "dsc_Test")
     if not rows or any(k not in rows[0] for k in need):
         raise ValueError(f"{path}: expected a samples.csv of `banet evaluate` with columns {need}")
-    return with_attached_share({k: np.array([float(r[k]) for r in rows]) for k in rows[0]})
-
-
-def with_attached_share(cols: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    """``cols`` (per-sample columns named as in ``samples.csv``) with ``attached_share``."""
+    cols = {k: np.array([float(r[k]) for r in rows]) for k in rows[0]}
     return {**cols, "attached_share": attached_share(cols["dsc_All"], cols["tpr_All"])}
 
 

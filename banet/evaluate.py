@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from banet.breakdown import breakdown_report, with_attached_share
+from banet.breakdown import breakdown_report, read_samples
 from banet.data import material_of, open_dataset
 from banet.grid import GridSpec
 from banet.metrics import check_threshold, dice_score, median_iqr_text, true_positive_rate
@@ -250,5 +250,7 @@ def write_report(scores: list[SampleScores], out: str | os.PathLike) -> Path:
     for i in range(len(scores)):
         lines.append(",".join(f"{v[i]:{fmt.get(k, '.5g')}}" for k, v in cols.items()))
     atomic_write_text(out / "samples.csv", "\n".join(lines) + "\n")
-    atomic_write_text(out / "breakdown.md", breakdown_report(with_attached_share(cols)))
+    # From the CSV as written, so that `banet breakdown samples.csv` gives the same tables (the
+    # attached share derived from rounded scores can fall on the other side of a bin edge).
+    atomic_write_text(out / "breakdown.md", breakdown_report(read_samples(out / "samples.csv")))
     return out / "table1.md"

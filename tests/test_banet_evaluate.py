@@ -5,7 +5,7 @@ import pytest
 import torch
 from small_samples import SMALL
 
-from banet.breakdown import read_samples
+from banet.breakdown import breakdown_report, read_samples
 from banet.evaluate import CONFIGS, evaluate, markdown_report, table_rows, write_report
 from banet.generate import generate
 from banet.model import UNet, UNetConfig, save_weights
@@ -63,6 +63,7 @@ def test_report_layout(scored, tmp_path):
     assert f"### Test by sample difficulty ({len(scores)} samples)" in breakdown
     cols = read_samples(tmp_path / "samples.csv")
     assert np.all((cols["attached_share"] > 0) & (cols["attached_share"] <= 1))
+    assert breakdown == breakdown_report(cols)  # what `banet breakdown samples.csv` prints
 
 
 def test_cli_evaluate_writes_figure(scored, tmp_path):
