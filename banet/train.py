@@ -9,8 +9,9 @@ registered correspondence would (`banet.augment`); ``symmetries`` mirrors and tu
 (`banet.symmetry`). ``ema_decay`` keeps an exponential moving average of the weights beside
 them, validated and saved on its own (``ema_best.pt``).
 
-Files in ``out_dir``: ``last.pt`` and ``last.optim-<epoch>.pt`` (the checkpoint, every epoch;
-the optimizer state in a file of its own keeps each under 16 MiB for the default model),
+Files in ``out_dir``: ``last.pt`` with ``last.optim-<epoch>-<k>.pt`` and ``last.ema-<epoch>-<k>.pt``
+(the checkpoint, every epoch; the optimizer state and the moving average in side files of at
+most 15 MiB each, so that every file fits the 16 MiB a GPU call brings back),
 ``best.pt`` (float32 weights of the epoch with the best median validation DSC, read by
 `banet.model.load_weights`), ``ema_best.pt`` and ``ema_last.pt`` (with ``ema_decay``: the
 weights' moving average at its best validation and after the latest epoch), ``log.csv`` (one
@@ -51,7 +52,8 @@ from dissect_env.fileio import atomic_write_bytes, atomic_write_text
 
 __all__ = ["CHECKPOINT_FORMAT", "EMA_LOG_COLUMNS", "HELP", "LOG_COLUMNS", "TrainConfig", "Trainer"]
 
-CHECKPOINT_FORMAT = "banet-train-checkpoint/1"
+CHECKPOINT_FORMAT = "banet-train-checkpoint/2"
+_READABLE_FORMATS = ("banet-train-checkpoint/1", CHECKPOINT_FORMAT)
 _AMP = ("auto", "bf16", "fp16", "off")
 # Fields that may differ when a run is resumed: they change where the run goes, not its math.
 _RUNTIME_FIELDS = ("device", "num_workers", "deterministic", "preload")
@@ -239,6 +241,30 @@ def _epoch_seed(seed: int, epoch: int, stream: int = 0) -> int:
     return int(np.random.SeedSequence(entropy).generate_state(1, np.uint64)[0] >> 1)
 
 
+def _tensor_bytes(value) -> int:
+    """Bytes of the tensors in ``value`` (a tensor, or a dict of them, as in AdamW's state)."""
+    if isinstance(value, torch.Tensor):
+        return value.numel() * value.element_size()
+    if isinstance(value, dict):
+        return sum(_tensor_bytes(v) for v in value.values())
+    return 0
+
+
+def _split_by_bytes(items: dict, limit: int) -> list[dict]:
+    """Consecutive groups of ``items`` of at most ``limit`` tensor bytes each (an item larger
+    than ``limit`` alone in its group); always at least one group, so an empty state saves."""
+    groups: list[dict] = [{}]
+    size = 0
+    for key, value in items.items():
+        n = _tensor_bytes(value)
+        if groups[-1] and size + n > limit:
+            groups.append({})
+            size = 0
+        groups[-1][key] = value
+        size += n
+    return groups
+
+
 class Trainer:
     """Trains a `UNet` on datasets of ``{"input": (C, D, D, D), "label": (1, D, D, D)}`` items.
 
@@ -246,6 +272,9 @@ class Trainer:
     `make_loader`, `train_step`, `evaluate`, `on_epoch_end`. `fit` runs the epochs; per epoch:
     train, validate, checkpoint, log, then `on_epoch_end`.
     """
+
+    checkpoint_file_bytes = 15 * 2**20
+    """Tensor bytes per checkpoint side file (the pickling adds a few kB: under 16 MiB)."""
 
     def __init__(
         self,
@@ -548,32 +577,48 @@ class Trainer:
     def save_checkpoint(self, path: str | os.PathLike) -> None:
         """Everything `load_checkpoint` needs to continue, written atomically.
 
-        The optimizer state (AdamW's two moments, twice the weights' size) goes to its own file,
-        ``<stem>.optim-<epoch>.pt``, written first and named in the main file, so that neither
-        file of the default model exceeds 16 MiB; a kill between the two writes leaves the
-        previous pair intact, and older optimizer files are removed only afterwards.
+        The main file holds the weights, schedule and history; AdamW's two moments (twice the
+        weights' size) and the moving average go to side files named in it,
+        ``<stem>.optim-<epoch>-<k>.pt`` and ``<stem>.ema-<epoch>-<k>.pt``, each at most
+        ``checkpoint_file_bytes`` of tensors, so that every file of a model of up to about 15
+        MiB of weights fits the 16 MiB a GPU call brings back. The side files are written
+        first: a kill before the main file leaves the previous set intact, and older side
+        files are removed only afterwards.
         """
         path = Path(path)
-        optim_name = f"{path.stem}.optim-{self.epoch:04d}.pt"
-        optim_state = {"epoch": self.epoch, "optimizer": self.optimizer.state_dict()}
-        self._save(optim_state, path.parent / optim_name)
+        optim = self.optimizer.state_dict()
+        names = self._save_parts(path, "optim", optim["state"])
+        ema = [] if self.ema is None else self._save_parts(path, "ema", self.ema.state_dict())
         state = {
             "format": CHECKPOINT_FORMAT,
             "epoch": self.epoch,
             "config": self.config.to_dict(),
             "model": self.model.state_dict(),
-            "optimizer_file": optim_name,
+            "optimizer_groups": optim["param_groups"],
+            "optimizer_files": names,
+            "ema_files": ema,
             "scheduler": self.scheduler.state_dict(),
             "scaler": self.scaler.state_dict(),
             "history": self.history,
             "best_dsc": self.best_dsc,
-            "ema": None if self.ema is None else self.ema.state_dict(),
             "best_ema_dsc": self.best_ema_dsc,
         }
         self._save(state, path)
-        for old in path.parent.glob(f"{path.stem}.optim-*.pt"):
-            if old.name != optim_name:
-                old.unlink(missing_ok=True)
+        keep = set(names) | set(ema)
+        for kind in ("optim", "ema"):
+            for old in path.parent.glob(f"{path.stem}.{kind}-*.pt"):
+                if old.name not in keep:
+                    old.unlink(missing_ok=True)
+
+    def _save_parts(self, path: Path, kind: str, items: dict) -> list[str]:
+        """Write ``items`` (a mapping of tensors or of dicts of tensors) as consecutive
+        groups of at most ``checkpoint_file_bytes`` each; returns the file names in order."""
+        names = []
+        for k, group in enumerate(_split_by_bytes(items, self.checkpoint_file_bytes)):
+            name = f"{path.stem}.{kind}-{self.epoch:04d}-{k}.pt"
+            self._save({"epoch": self.epoch, "kind": kind, "items": group}, path.parent / name)
+            names.append(name)
+        return names
 
     @staticmethod
     def _save(obj: dict, path: Path) -> None:
@@ -581,12 +626,30 @@ class Trainer:
         torch.save(obj, buf)
         atomic_write_bytes(path, buf.getvalue())
 
+    def _load_parts(self, path: Path, kind: str, names: list[str], epoch: int) -> dict:
+        """The mapping `_save_parts` split into ``names``, checked complete and of ``epoch``."""
+        items: dict = {}
+        for name in names:
+            part = path.parent / name
+            if not part.exists():
+                what = "optimizer state" if kind == "optim" else "moving average"
+                raise ValueError(f"{path} needs its {what} {part}, which is missing")
+            saved = torch.load(part, map_location=self.device, weights_only=True)
+            if saved.get("epoch") != epoch or saved.get("kind") != kind:
+                raise ValueError(
+                    f"{part} is the {saved.get('kind')} of epoch {saved.get('epoch')}, "
+                    f"not the {kind} of epoch {epoch}"
+                )
+            items.update(saved["items"])
+        return items
+
     def load_checkpoint(self, path: str | os.PathLike) -> None:
         """Restore the state saved by `save_checkpoint` (its config must match, but for
-        device, workers, determinism and preloading)."""
+        device, workers, determinism and preloading); checkpoints of the earlier format, with
+        one optimizer file and the moving average inline, load too."""
         path = Path(path)
         state = torch.load(path, map_location=self.device, weights_only=True)
-        if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
+        if not isinstance(state, dict) or state.get("format") not in _READABLE_FORMATS:
             raise ValueError(f"{path} is not a {CHECKPOINT_FORMAT} checkpoint")
         saved = TrainConfig.from_dict(state["config"])
         diff = [
@@ -601,23 +664,32 @@ class Trainer:
                 f"(checkpoint: {[getattr(saved, d) for d in diff]}, "
                 f"now: {[getattr(self.config, d) for d in diff]})"
             )
-        optim_path = path.parent / state["optimizer_file"]
-        if not optim_path.exists():
-            raise ValueError(f"{path} needs its optimizer state {optim_path}, which is missing")
-        optim = torch.load(optim_path, map_location=self.device, weights_only=True)
-        if optim.get("epoch") != state["epoch"]:
-            raise ValueError(
-                f"{optim_path} is from epoch {optim.get('epoch')}, not {state['epoch']}"
-            )
+        epoch = int(state["epoch"])
+        if "optimizer_file" in state:  # format 1
+            optim_path = path.parent / state["optimizer_file"]
+            if not optim_path.exists():
+                raise ValueError(f"{path} needs its optimizer state {optim_path}, which is missing")
+            optim = torch.load(optim_path, map_location=self.device, weights_only=True)
+            if optim.get("epoch") != epoch:
+                raise ValueError(f"{optim_path} is from epoch {optim.get('epoch')}, not {epoch}")
+            optim, ema = optim["optimizer"], state["ema"]
+        else:
+            optim = {
+                "state": self._load_parts(path, "optim", state["optimizer_files"], epoch),
+                "param_groups": state["optimizer_groups"],
+            }
+            ema = self._load_parts(path, "ema", state["ema_files"], epoch) or None
         self.model.load_state_dict(state["model"])
-        self.optimizer.load_state_dict(optim["optimizer"])
+        self.optimizer.load_state_dict(optim)
         self.scheduler.load_state_dict(state["scheduler"])
         self.scaler.load_state_dict(state["scaler"])
-        self.epoch = int(state["epoch"])
+        self.epoch = epoch
         self.history = list(state["history"])
         self.best_dsc = float(state["best_dsc"])
         if self.ema is not None:
-            self.ema.load_state_dict(state["ema"])
+            if ema is None:
+                raise ValueError(f"{path} holds no moving average to continue")
+            self.ema.load_state_dict(ema)
             self.best_ema_dsc = float(state["best_ema_dsc"])
 
     # ---- helpers ----------------------------------------------------------------------------

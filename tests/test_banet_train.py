@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import io
 import math
 
 import numpy as np
@@ -126,7 +127,7 @@ def test_resume_refuses_a_changed_config(tmp_path):
     model, extra = load_weights(tmp_path / "last.pt")
     assert model.config == TINY and extra["epoch"] == 1
     # Without its optimizer file the checkpoint cannot continue, and says so.
-    (tmp_path / "last.optim-0001.pt").unlink()
+    (tmp_path / "last.optim-0001-0.pt").unlink()
     with pytest.raises(ValueError, match="optimizer state"):
         Trainer(_config(), train, val, tmp_path, resume=True, progress=False)
 
@@ -150,7 +151,7 @@ def test_logs_and_best_weights(tmp_path):
     assert extra["epoch"] == best["epoch"] and model.config == TINY
     assert (tmp_path / "config.json").exists()
     # One optimizer file, of the last epoch: older ones are removed once the pair is complete.
-    assert sorted(p.name for p in tmp_path.glob("last.optim-*.pt")) == ["last.optim-0002.pt"]
+    assert sorted(p.name for p in tmp_path.glob("last.optim-*.pt")) == ["last.optim-0002-0.pt"]
 
 
 def test_bad_datasets_and_configs(tmp_path):
@@ -390,3 +391,105 @@ def test_moving_average_of_the_weights_is_kept_validated_saved_and_resumed(tmp_p
     assert [r["ema_val_loss"] for r in resumed.history] == [r["ema_val_loss"] for r in full.history]
     with pytest.raises(ValueError, match="ema_decay"):
         _config(ema_decay=1.0)
+
+
+class _SmallFiles(_StopAfter):
+    """Checkpoint side files of at most 3 kB of tensors, so that every state is split."""
+
+    checkpoint_file_bytes = 3000
+
+
+def _ema_run_and_cut(tmp_path, stopper):
+    """A 2-epoch run with a moving average, and the same run cut after epoch 1 by
+    ``stopper``: (config, train set, validation set, the finished trainer, the cut's folder)."""
+    train, val = SyntheticBlobs(16, 16, seed=0), SyntheticBlobs(8, 16, seed=1)
+    cfg = _config(epochs=2, ema_decay=0.8, calibrate_samples=8)
+    full = Trainer(cfg, train, val, tmp_path / "full", progress=False)
+    full.fit()
+    cut = tmp_path / "cut"
+    with pytest.raises(_Stop):
+        stopper(cfg, train, val, cut, progress=False).fit()
+    return cfg, train, val, full, cut
+
+
+def _assert_same_weights_and_average(a: Trainer, b: Trainer) -> None:
+    for k, v in a.model.state_dict().items():
+        assert torch.equal(v, b.model.state_dict()[k]), k
+    for k, v in a.ema.state_dict().items():
+        assert torch.equal(v, b.ema.state_dict()[k]), k
+
+
+def test_checkpoint_side_files_are_split_by_size_and_resume_exactly(tmp_path):
+    cfg, train, val, full, cut = _ema_run_and_cut(tmp_path, _SmallFiles)
+    optim, ema = sorted(cut.glob("last.optim-*.pt")), sorted(cut.glob("last.ema-*.pt"))
+    # TINY's AdamW moments (2 x 4 bytes x ~5.7k weights) and its average need several files.
+    assert len(optim) >= 3 and len(ema) >= 2
+    assert all(p.name.startswith("last.optim-0001-") for p in optim)
+    state = torch.load(cut / "last.pt", weights_only=True)
+    assert state["optimizer_files"] == [f"last.optim-0001-{k}.pt" for k in range(len(optim))]
+    for p in optim + ema:
+        part = torch.load(p, weights_only=True)
+        assert sum(v.numel() * v.element_size() for v in _tensors(part["items"])) <= 3000 or (
+            len(part["items"]) == 1
+        )
+    # Resumed with the default size (one file each), it ends where the run without a cut did.
+    resumed = Trainer(cfg, train, val, cut, resume=True, progress=False)
+    resumed.fit()
+    _assert_same_weights_and_average(full, resumed)
+    opt_a, opt_b = full.optimizer.state_dict()["state"], resumed.optimizer.state_dict()["state"]
+    assert opt_a.keys() == opt_b.keys()
+    for i in opt_a:
+        assert torch.equal(opt_a[i]["exp_avg"], opt_b[i]["exp_avg"])
+    # The split files of epoch 1 are gone once epoch 2's are complete.
+    assert sorted(p.name for p in cut.glob("last.*-*.pt")) == [
+        "last.ema-0002-0.pt",
+        "last.optim-0002-0.pt",
+    ]
+
+
+def test_resume_names_a_missing_or_stale_side_file(tmp_path):
+    train, val = SyntheticBlobs(8, 16, seed=0), SyntheticBlobs(8, 16, seed=1)
+    cfg = _config(epochs=3, ema_decay=0.8, calibrate_samples=0)
+    with pytest.raises(_Stop):
+        _SmallFiles(cfg, train, val, tmp_path, progress=False).fit()
+    last_ema = sorted(tmp_path.glob("last.ema-*.pt"))[-1]
+    saved = last_ema.read_bytes()
+    last_ema.unlink()
+    with pytest.raises(ValueError, match=r"moving average .*missing"):
+        Trainer(cfg, train, val, tmp_path, resume=True, progress=False)
+    # A side file of another epoch (a copy mixed up between runs) is refused, not loaded.
+    part = torch.load(io.BytesIO(saved), weights_only=True)
+    torch.save({**part, "epoch": 7}, last_ema)
+    with pytest.raises(ValueError, match="epoch 7"):
+        Trainer(cfg, train, val, tmp_path, resume=True, progress=False)
+
+
+def test_checkpoints_of_the_first_format_still_resume(tmp_path):
+    """Format 1 (one optimizer file, the moving average inside last.pt), as runs before
+    2026-12-22 wrote it, continues exactly like the current format."""
+    cfg, train, val, full, cut = _ema_run_and_cut(tmp_path, _StopAfter)
+    new = torch.load(cut / "last.pt", weights_only=True)
+    optim = torch.load(cut / new["optimizer_files"][0], weights_only=True)["items"]
+    ema = torch.load(cut / new["ema_files"][0], weights_only=True)["items"]
+    for p in cut.glob("last.*-*.pt"):
+        p.unlink()
+    old = {
+        k: v
+        for k, v in new.items()
+        if k not in ("optimizer_groups", "optimizer_files", "ema_files")
+    }
+    optimizer = {"state": optim, "param_groups": new["optimizer_groups"]}
+    torch.save({"epoch": 1, "optimizer": optimizer}, cut / "last.optim-0001.pt")
+    old.update(format="banet-train-checkpoint/1", optimizer_file="last.optim-0001.pt", ema=ema)
+    torch.save(old, cut / "last.pt")
+    resumed = Trainer(cfg, train, val, cut, resume=True, progress=False)
+    resumed.fit()
+    _assert_same_weights_and_average(full, resumed)
+
+
+def _tensors(items):
+    for v in items.values():
+        if isinstance(v, dict):
+            yield from _tensors(v)
+        elif isinstance(v, torch.Tensor):
+            yield v

@@ -2,14 +2,15 @@
 # Sourced at the end of calls 2-4: the pipeline's logs, weights and reports into $OUT.
 # A call brings back at most 8 files of 16 MiB, 64 MiB in all, and the defaults here make 12
 # (the device tool names those left out): CANDIDATES names the weights to copy (all six by
-# default, 5.6 MiB each for the default model; a wider network needs fewer) and RESUME_FILES=0
-# leaves out what a later machine needs to resume (over 16 MiB a file beyond about 2M
-# parameters: a wider run is warm-started with --init-weights instead).
+# default; 12.4 MiB each for the default model since 2026-12-22, so name at most four) and
+# RESUME_FILES=0 leaves out what a later machine needs to resume: last.pt and its side files,
+# each under 16 MiB (banet.train splits them), about 50 MiB in four files for the default
+# model with --ema-decay, so a call brings back either those and one candidate or the candidates.
 for f in ${CANDIDATES:-best ema_best ema_last best_f32 ema_best_f32 ema_last_f32}; do
   [ -f $RUN/$f.pt ] && cp $RUN/$f.pt "$OUT/" || echo "collect: no $RUN/$f.pt (yet)"
 done
 if [ "${RESUME_FILES:-1}" = 1 ]; then  # pipeline.sh's RESUME_FROM
-  mkdir -p "$OUT/run" && cp $RUN/last.pt $RUN/last.optim-*.pt $RUN/config.json $RUN/log.csv "$OUT/run/" 2>/dev/null
+  mkdir -p "$OUT/run" && cp $RUN/last.pt $RUN/last.optim-*.pt $RUN/last.ema-*.pt $RUN/config.json $RUN/log.csv "$OUT/run/" 2>/dev/null
 fi
 cp $RUN/log.csv /tmp/pipe/ 2>/dev/null
 tar czf "$OUT/pipe.tgz" -C /tmp pipe 2>/dev/null

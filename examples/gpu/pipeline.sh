@@ -44,7 +44,7 @@ if [ "${NUM_TEST:-380}" != 0 ]; then
   cp $DATA/test/manifest.json $P/test_manifest.json
 fi
 cp $TRAIN/manifest.json $P/train_manifest.json
-# RESUME_FROM: a folder with an earlier machine's last.pt, its optimizer file, config.json and
+# RESUME_FROM: a folder with an earlier machine's last.pt, its side files, config.json and
 # log.csv (collect.sh brings them back under $OUT/run): continue that run, whose epoch count
 # (and so its one-cycle schedule) is fixed by its config, on the regenerated (or unpacked)
 # training set.
