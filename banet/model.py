@@ -56,19 +56,20 @@ class UNetConfig:
     Attributes:
         in_channels: input channels (4: SDF + 3 displacement components).
         widths: feature channels per resolution level, finest first; ``len(widths) - 1`` max-pools.
-            The paper gives no widths. Default 8-16-32-64-128: five levels take 64^3 down to the
-            paper's 4^3; doubling per level (8x fewer voxels, 4x more channel pairs) halves the
-            work at each coarser level, so the finest level's 262k voxels dominate the CPU time
-            and set its width, while the parameters sit at the coarse levels. These, which do the
-            global reasoning (a grasp on one side, attachments on the other), hold almost all of
-            the 1.47M parameters (5.6 MiB as float32: the 16 MiB limit holds even without
-            float16); the input has only 4 smooth channels (SDF and a kernel-smoothed
-            displacement), so 8 features suffice at full resolution. With
-            `optimize_for_inference` it predicts in about 80 ms (float32) or 27 ms (bfloat16) on 2
-            cores of this machine's CPU, leaving room for voxelization in the 250 ms budget on
-            either path. 16-32-64-128-256 (5.9M parameters, 11.2 MiB as float16) is the measured
-            larger alternative: about 60 ms in bfloat16 but about 200-240 ms in float32, so it
-            meets the CPU budget only where the CPU has native bfloat16.
+            The paper gives no widths. Default 8-16-48-96-192, the shipped model's: five levels
+            take 64^3 down to the paper's 4^3; the finest level's 262k voxels dominate the CPU
+            time and set its width (the input has only 4 smooth channels, SDF and a
+            kernel-smoothed displacement, so 8 features suffice there), while the coarse
+            levels, which do the global reasoning (a grasp on one side, attachments on the
+            other), hold almost all of the 3.25M parameters (12.4 MiB as float32, under the 16
+            MiB limit without float16). It replaced 8-16-32-64-128 (1.47M parameters), which
+            underfit: trained on 15000 samples it scored no better on its own training
+            samples than on new ones (median DSC 0.805 and 0.808); widened (`banet.widen`) and
+            trained 26 more epochs it scores 0.812 on the held-out set. The coarse levels cost
+            little time: with `optimize_for_inference` the whole CPU prediction takes about
+            7 % longer. 16-32-64-128-256 (5.9M parameters, 11.2 MiB as float16) was measured
+            too: about 200-240 ms in float32 on 2 cores, over the CPU budget, because it
+            doubles the finest level.
         convs: 3^3 convolutions per level, finest first, used in the encoder and the decoder of
             that level (the coarsest entry is the bottleneck). Default: UNet's usual two
             everywhere. One convolution at full resolution was measured too: with
@@ -86,7 +87,7 @@ class UNetConfig:
     """
 
     in_channels: int = 4
-    widths: tuple[int, ...] = (8, 16, 32, 64, 128)
+    widths: tuple[int, ...] = (8, 16, 48, 96, 192)
     convs: tuple[int, ...] = (2, 2, 2, 2, 2)
     norm: str = "batch"
     dropout: float = 0.5
