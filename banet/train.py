@@ -50,7 +50,15 @@ from banet.model import UNet, UNetConfig, load_weights, save_weights
 from banet.symmetry import random_symmetry
 from dissect_env.fileio import atomic_write_bytes, atomic_write_text
 
-__all__ = ["CHECKPOINT_FORMAT", "EMA_LOG_COLUMNS", "HELP", "LOG_COLUMNS", "TrainConfig", "Trainer"]
+__all__ = [
+    "CHECKPOINT_FORMAT",
+    "EMA_LOG_COLUMNS",
+    "HELP",
+    "LOG_COLUMNS",
+    "TrainConfig",
+    "Trainer",
+    "checkpoint_files",
+]
 
 CHECKPOINT_FORMAT = "banet-train-checkpoint/2"
 _READABLE_FORMATS = ("banet-train-checkpoint/1", CHECKPOINT_FORMAT)
@@ -242,12 +250,8 @@ def _epoch_seed(seed: int, epoch: int, stream: int = 0) -> int:
 
 
 def _tensor_bytes(value) -> int:
-    """Bytes of the tensors in ``value`` (a tensor, or a dict of them, as in AdamW's state)."""
-    if isinstance(value, torch.Tensor):
-        return value.numel() * value.element_size()
-    if isinstance(value, dict):
-        return sum(_tensor_bytes(v) for v in value.values())
-    return 0
+    """Bytes of ``value`` if it is a tensor, else 0 (small Python values)."""
+    return value.numel() * value.element_size() if isinstance(value, torch.Tensor) else 0
 
 
 def _split_by_bytes(items: dict, limit: int) -> list[dict]:
@@ -263,6 +267,22 @@ def _split_by_bytes(items: dict, limit: int) -> list[dict]:
         groups[-1][key] = value
         size += n
     return groups
+
+
+def checkpoint_files(path: str | os.PathLike) -> list[Path]:
+    """The files of the checkpoint ``path`` (``last.pt``): itself, then the side files it names.
+
+    To copy a checkpoint while a run may write the next one, copy ``path`` first and ask this
+    of the copy: the side files it names stay until the next save is complete.
+    """
+    path = Path(path)
+    state = torch.load(path, map_location="cpu", weights_only=True)
+    if not isinstance(state, dict) or state.get("format") not in _READABLE_FORMATS:
+        raise ValueError(f"{path} is not a checkpoint of {' or '.join(_READABLE_FORMATS)}")
+    names = state.get("optimizer_files", []) + state.get("ema_files", [])
+    if "optimizer_file" in state:  # format 1
+        names = [state["optimizer_file"]]
+    return [path] + [path.parent / n for n in names]
 
 
 class Trainer:
@@ -581,16 +601,22 @@ class Trainer:
         weights' size) and the moving average go to side files named in it,
         ``<stem>.optim-<epoch>-<k>.pt`` and ``<stem>.ema-<epoch>-<k>.pt``, each at most
         ``checkpoint_file_bytes`` of tensors, so that every file of a model of up to about 15
-        MiB of weights fits the 16 MiB a GPU call brings back. The side files are written
-        first: a kill before the main file leaves the previous set intact, and older side
-        files are removed only afterwards.
+        MiB of weights fits the 16 MiB a GPU call brings back (a single tensor over the limit
+        gets a file of its own). A random token in the main file and in every part ties them
+        to one save. The side files are written first: a kill before the main file leaves the
+        previous set intact, and older side files are removed only afterwards. Copy a running
+        checkpoint with `checkpoint_files`.
         """
         path = Path(path)
+        token = os.urandom(8).hex()  # ties the parts to this save: no mix of two runs' files
         optim = self.optimizer.state_dict()
-        names = self._save_parts(path, "optim", optim["state"])
-        ema = [] if self.ema is None else self._save_parts(path, "ema", self.ema.state_dict())
+        moments = {f"{i}.{k}": v for i, st in optim["state"].items() for k, v in st.items()}
+        names = self._save_parts(path, "optim", moments, token)
+        ema_state = {} if self.ema is None else self.ema.state_dict()
+        ema = self._save_parts(path, "ema", ema_state, token) if ema_state else []
         state = {
             "format": CHECKPOINT_FORMAT,
+            "token": token,
             "epoch": self.epoch,
             "config": self.config.to_dict(),
             "model": self.model.state_dict(),
@@ -610,13 +636,15 @@ class Trainer:
                 if old.name not in keep:
                     old.unlink(missing_ok=True)
 
-    def _save_parts(self, path: Path, kind: str, items: dict) -> list[str]:
-        """Write ``items`` (a mapping of tensors or of dicts of tensors) as consecutive
-        groups of at most ``checkpoint_file_bytes`` each; returns the file names in order."""
+    def _save_parts(self, path: Path, kind: str, items: dict, token: str) -> list[str]:
+        """Write ``items`` (a mapping of tensors) as consecutive groups of at most
+        ``checkpoint_file_bytes`` each (a larger tensor alone in its file); returns the file
+        names in order."""
         names = []
         for k, group in enumerate(_split_by_bytes(items, self.checkpoint_file_bytes)):
             name = f"{path.stem}.{kind}-{self.epoch:04d}-{k}.pt"
-            self._save({"epoch": self.epoch, "kind": kind, "items": group}, path.parent / name)
+            part = {"epoch": self.epoch, "kind": kind, "token": token, "items": group}
+            self._save(part, path.parent / name)
             names.append(name)
         return names
 
@@ -626,8 +654,10 @@ class Trainer:
         torch.save(obj, buf)
         atomic_write_bytes(path, buf.getvalue())
 
-    def _load_parts(self, path: Path, kind: str, names: list[str], epoch: int) -> dict:
-        """The mapping `_save_parts` split into ``names``, checked complete and of ``epoch``."""
+    def _load_parts(self, path: Path, kind: str, names: list[str], state: dict) -> dict:
+        """The mapping `_save_parts` split into ``names``, checked complete and written by
+        the same save as the main file ``state``."""
+        epoch = state["epoch"]
         items: dict = {}
         for name in names:
             part = path.parent / name
@@ -640,6 +670,8 @@ class Trainer:
                     f"{part} is the {saved.get('kind')} of epoch {saved.get('epoch')}, "
                     f"not the {kind} of epoch {epoch}"
                 )
+            if saved.get("token") != state["token"]:
+                raise ValueError(f"{part} was written by another save than {path}")
             items.update(saved["items"])
         return items
 
@@ -650,7 +682,7 @@ class Trainer:
         path = Path(path)
         state = torch.load(path, map_location=self.device, weights_only=True)
         if not isinstance(state, dict) or state.get("format") not in _READABLE_FORMATS:
-            raise ValueError(f"{path} is not a {CHECKPOINT_FORMAT} checkpoint")
+            raise ValueError(f"{path} is not a checkpoint of {' or '.join(_READABLE_FORMATS)}")
         saved = TrainConfig.from_dict(state["config"])
         diff = [
             f.name
@@ -674,11 +706,12 @@ class Trainer:
                 raise ValueError(f"{optim_path} is from epoch {optim.get('epoch')}, not {epoch}")
             optim, ema = optim["optimizer"], state["ema"]
         else:
-            optim = {
-                "state": self._load_parts(path, "optim", state["optimizer_files"], epoch),
-                "param_groups": state["optimizer_groups"],
-            }
-            ema = self._load_parts(path, "ema", state["ema_files"], epoch) or None
+            moments: dict[int, dict] = {}
+            for key, v in self._load_parts(path, "optim", state["optimizer_files"], state).items():
+                i, name = key.split(".", 1)
+                moments.setdefault(int(i), {})[name] = v
+            optim = {"state": moments, "param_groups": state["optimizer_groups"]}
+            ema = self._load_parts(path, "ema", state["ema_files"], state) or None
         self.model.load_state_dict(state["model"])
         self.optimizer.load_state_dict(optim)
         self.scheduler.load_state_dict(state["scheduler"])

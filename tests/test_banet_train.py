@@ -14,7 +14,7 @@ from banet.cli import main
 from banet.metrics import binarize, dice_score, true_positive_rate
 from banet.model import UNetConfig, load_weights
 from banet.synthetic import SyntheticBlobs
-from banet.train import EMA_LOG_COLUMNS, LOG_COLUMNS, TrainConfig, Trainer
+from banet.train import EMA_LOG_COLUMNS, LOG_COLUMNS, TrainConfig, Trainer, checkpoint_files
 
 TINY = UNetConfig(widths=(4, 8, 16), convs=(1, 1, 1), dropout=0.1)
 
@@ -150,8 +150,13 @@ def test_logs_and_best_weights(tmp_path):
     best = max(trainer.history, key=lambda r: r["val_dsc_median"])
     assert extra["epoch"] == best["epoch"] and model.config == TINY
     assert (tmp_path / "config.json").exists()
-    # One optimizer file, of the last epoch: older ones are removed once the pair is complete.
-    assert sorted(p.name for p in tmp_path.glob("last.optim-*.pt")) == ["last.optim-0002-0.pt"]
+    # One optimizer file, of the last epoch: older ones are removed once the pair is complete;
+    # without a moving average there is no file for one.
+    assert sorted(p.name for p in tmp_path.glob("last.*-*.pt")) == ["last.optim-0002-0.pt"]
+    assert checkpoint_files(tmp_path / "last.pt") == [
+        tmp_path / "last.pt",
+        tmp_path / "last.optim-0002-0.pt",
+    ]
 
 
 def test_bad_datasets_and_configs(tmp_path):
@@ -462,6 +467,12 @@ def test_resume_names_a_missing_or_stale_side_file(tmp_path):
     torch.save({**part, "epoch": 7}, last_ema)
     with pytest.raises(ValueError, match="epoch 7"):
         Trainer(cfg, train, val, tmp_path, resume=True, progress=False)
+    # So is one of the same epoch written by another save (two machines resumed from one copy).
+    torch.save({**part, "token": "0" * 16}, last_ema)
+    with pytest.raises(ValueError, match="another save"):
+        Trainer(cfg, train, val, tmp_path, resume=True, progress=False)
+    last_ema.write_bytes(saved)
+    assert Trainer(cfg, train, val, tmp_path, resume=True, progress=False).epoch == 1
 
 
 def test_checkpoints_of_the_first_format_still_resume(tmp_path):
@@ -469,15 +480,16 @@ def test_checkpoints_of_the_first_format_still_resume(tmp_path):
     2026-12-22 wrote it, continues exactly like the current format."""
     cfg, train, val, full, cut = _ema_run_and_cut(tmp_path, _StopAfter)
     new = torch.load(cut / "last.pt", weights_only=True)
-    optim = torch.load(cut / new["optimizer_files"][0], weights_only=True)["items"]
+    moments = torch.load(cut / new["optimizer_files"][0], weights_only=True)["items"]
+    optim: dict = {}
+    for key, v in moments.items():
+        i, name = key.split(".", 1)
+        optim.setdefault(int(i), {})[name] = v
     ema = torch.load(cut / new["ema_files"][0], weights_only=True)["items"]
     for p in cut.glob("last.*-*.pt"):
         p.unlink()
-    old = {
-        k: v
-        for k, v in new.items()
-        if k not in ("optimizer_groups", "optimizer_files", "ema_files")
-    }
+    dropped = ("optimizer_groups", "optimizer_files", "ema_files", "token")
+    old = {k: v for k, v in new.items() if k not in dropped}
     optimizer = {"state": optim, "param_groups": new["optimizer_groups"]}
     torch.save({"epoch": 1, "optimizer": optimizer}, cut / "last.optim-0001.pt")
     old.update(format="banet-train-checkpoint/1", optimizer_file="last.optim-0001.pt", ema=ema)
@@ -493,3 +505,41 @@ def _tensors(items):
             yield from _tensors(v)
         elif isinstance(v, torch.Tensor):
             yield v
+
+
+def test_copy_checkpoint_copies_what_last_pt_names_while_the_run_moves_on(tmp_path):
+    """examples/gpu/copy_checkpoint.py: a copy taken between two saves is retried, and the copy
+    holds exactly one complete, resumable checkpoint."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "examples" / "gpu" / "copy_checkpoint.py"
+    spec = importlib.util.spec_from_file_location("copy_checkpoint", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    cfg, train, val, full, cut = _ema_run_and_cut(tmp_path, _SmallFiles)
+    # A run that saved epoch 2's last.pt but whose side files the copy missed: the first
+    # attempt fails on a missing file; the retry (after epoch 2's files appear) succeeds.
+    names = [p.name for p in checkpoint_files(cut / "last.pt")[1:]]
+    hidden = cut / names[-1]
+    kept = hidden.read_bytes()
+    hidden.unlink()
+    real_sleep = mod.time.sleep
+    mod.time.sleep = lambda s: hidden.write_bytes(kept)
+    try:
+        assert mod.copy_checkpoint(cut, tmp_path / "copy")
+    finally:
+        mod.time.sleep = real_sleep
+    copied = sorted(p.name for p in (tmp_path / "copy").iterdir())
+    assert copied == sorted(["last.pt", "config.json", "log.csv", *names])
+    resumed = Trainer(cfg, train, val, tmp_path / "copy", resume=True, progress=False)
+    resumed.fit()
+    _assert_same_weights_and_average(full, resumed)
+    # With the file gone for good, no partial copy is left behind and the old copy is kept.
+    hidden.unlink()
+    mod.time.sleep = lambda s: None
+    try:
+        assert not mod.copy_checkpoint(cut, tmp_path / "copy", attempts=2)
+    finally:
+        mod.time.sleep = real_sleep
+    assert not (tmp_path / "copy.partial").exists() and (tmp_path / "copy" / "last.pt").exists()

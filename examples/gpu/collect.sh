@@ -9,8 +9,10 @@
 for f in ${CANDIDATES:-best ema_best ema_last best_f32 ema_best_f32 ema_last_f32}; do
   [ -f $RUN/$f.pt ] && cp $RUN/$f.pt "$OUT/" || echo "collect: no $RUN/$f.pt (yet)"
 done
-if [ "${RESUME_FILES:-1}" = 1 ]; then  # pipeline.sh's RESUME_FROM
-  mkdir -p "$OUT/run" && cp $RUN/last.pt $RUN/last.optim-*.pt $RUN/last.ema-*.pt $RUN/config.json $RUN/log.csv "$OUT/run/" 2>/dev/null
+if [ "${RESUME_FILES:-1}" = 1 ] && [ -f $RUN/last.pt ]; then  # pipeline.sh's RESUME_FROM
+  # The run may save its next epoch meanwhile: copy last.pt, then exactly the files it names.
+  python3 "$(dirname "${BASH_SOURCE[0]}")/copy_checkpoint.py" $RUN "$OUT/run" \
+    || echo "collect: no complete checkpoint of $RUN copied"
 fi
 cp $RUN/log.csv /tmp/pipe/ 2>/dev/null
 tar czf "$OUT/pipe.tgz" -C /tmp pipe 2>/dev/null
