@@ -269,6 +269,14 @@ def _split_by_bytes(items: dict, limit: int) -> list[dict]:
     return groups
 
 
+def _load_main_file(path: Path, map_location) -> dict:
+    """A checkpoint's main file, refused unless of a format this module reads."""
+    state = torch.load(path, map_location=map_location, weights_only=True)
+    if not isinstance(state, dict) or state.get("format") not in _READABLE_FORMATS:
+        raise ValueError(f"{path} is not a checkpoint of {' or '.join(_READABLE_FORMATS)}")
+    return state
+
+
 def checkpoint_files(path: str | os.PathLike) -> list[Path]:
     """The files of the checkpoint ``path`` (``last.pt``): itself, then the side files it names.
 
@@ -276,9 +284,7 @@ def checkpoint_files(path: str | os.PathLike) -> list[Path]:
     of the copy: the side files it names stay until the next save is complete.
     """
     path = Path(path)
-    state = torch.load(path, map_location="cpu", weights_only=True)
-    if not isinstance(state, dict) or state.get("format") not in _READABLE_FORMATS:
-        raise ValueError(f"{path} is not a checkpoint of {' or '.join(_READABLE_FORMATS)}")
+    state = _load_main_file(path, "cpu")
     names = state.get("optimizer_files", []) + state.get("ema_files", [])
     if "optimizer_file" in state:  # format 1
         names = [state["optimizer_file"]]
@@ -680,9 +686,7 @@ class Trainer:
         device, workers, determinism and preloading); checkpoints of the earlier format, with
         one optimizer file and the moving average inline, load too."""
         path = Path(path)
-        state = torch.load(path, map_location=self.device, weights_only=True)
-        if not isinstance(state, dict) or state.get("format") not in _READABLE_FORMATS:
-            raise ValueError(f"{path} is not a checkpoint of {' or '.join(_READABLE_FORMATS)}")
+        state = _load_main_file(path, self.device)
         saved = TrainConfig.from_dict(state["config"])
         diff = [
             f.name

@@ -157,6 +157,8 @@ def test_logs_and_best_weights(tmp_path):
         tmp_path / "last.pt",
         tmp_path / "last.optim-0002-0.pt",
     ]
+    with pytest.raises(ValueError, match="not a checkpoint of"):
+        checkpoint_files(tmp_path / "best.pt")  # weights, not a training checkpoint
 
 
 def test_bad_datasets_and_configs(tmp_path):
