@@ -379,6 +379,10 @@ def _run_inspect(args: argparse.Namespace) -> int:
 
 _PRECISION_HELP = "network precision: auto (fp32 on CPU, fp16 on CUDA), fp32, bf16 or fp16 (CUDA)"
 _SYMMETRIC_HELP = "average the network over the grid's 8 mirror/swap symmetries (8x its time)"
+_THRESHOLD_HELP = (
+    "probability counted attached (default: the shipped model card's for one pass or "
+    "--symmetric, 0.5 for other weights)"
+)
 
 
 def _add_evaluate(p: argparse.ArgumentParser) -> None:
@@ -388,7 +392,7 @@ def _add_evaluate(p: argparse.ArgumentParser) -> None:
     p.add_argument("--device", choices=("cpu", "cuda"), default="cpu", help="network device")
     p.add_argument("--precision", choices=PRECISIONS, default="auto", help=_PRECISION_HELP)
     p.add_argument("--symmetric", action="store_true", help=_SYMMETRIC_HELP)
-    p.add_argument("--threshold", type=float, default=0.5, help="probability counted attached")
+    p.add_argument("--threshold", type=float, default=None, help=_THRESHOLD_HELP)
     p.add_argument("--workers", type=int, default=1, help="processes for the re-simulations")
     p.add_argument("--limit", type=int, default=None, help="evaluate only the first N samples")
     p.add_argument("--figure-samples", type=int, default=3, help="columns of fig4.png (0: none)")
@@ -397,29 +401,33 @@ def _add_evaluate(p: argparse.ArgumentParser) -> None:
 
 def _run_evaluate(args: argparse.Namespace) -> int:
     from banet.evaluate import evaluate, markdown_report, write_report
+    from banet.predict import AttachmentPredictor
 
+    predictor = AttachmentPredictor.from_pretrained(
+        args.weights,
+        device=args.device,
+        precision=args.precision,
+        symmetric=args.symmetric,
+        threshold=args.threshold,
+    )
     scores = evaluate(
         args.test,
         args.weights,
         device=args.device,
         precision=args.precision,
         symmetric=args.symmetric,
-        threshold=args.threshold,
+        threshold=predictor.threshold,
         workers=args.workers,
         limit=args.limit,
         progress=not args.no_progress,
     )
-    write_report(scores, args.out)
-    print(markdown_report(scores))
+    write_report(scores, args.out, threshold=predictor.threshold)
+    print(markdown_report(scores, threshold=predictor.threshold))
     if args.figure_samples > 0:
         from pathlib import Path
 
         from banet.figures import draw_fig4
-        from banet.predict import AttachmentPredictor
 
-        predictor = AttachmentPredictor.from_pretrained(
-            args.weights, device=args.device, precision=args.precision, symmetric=args.symmetric
-        )
         picks = list(range(min(args.figure_samples, len(scores))))
         print(f"wrote {draw_fig4(args.test, predictor, picks, Path(args.out) / 'fig4.png')}")
     return 0
@@ -465,6 +473,16 @@ def _add_score(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threshold", type=float, default=0.5, help="probability counted attached")
 
 
+def _network_options(args: argparse.Namespace) -> dict:
+    """How `banet score` and `banet threshold` run the network, from their shared flags."""
+    return {
+        "device": args.device,
+        "precision": args.precision,
+        "symmetric": args.symmetric,
+        "batch_size": args.batch_size,
+    }
+
+
 def _run_score(args: argparse.Namespace) -> int:
     from banet.score import format_paired, format_scores, load_split, score_weights
 
@@ -475,21 +493,68 @@ def _run_score(args: argparse.Namespace) -> int:
     print(f"banet score: {len(inputs)} {args.split} samples of {args.data}")
     first = None
     for w in args.weights:
-        s = score_weights(
-            w,
-            inputs,
-            labels,
-            device=args.device,
-            precision=args.precision,
-            symmetric=args.symmetric,
-            batch_size=args.batch_size,
-            threshold=args.threshold,
-        )
+        s = score_weights(w, inputs, labels, threshold=args.threshold, **_network_options(args))
         print(format_scores(s), flush=True)
         if first is None:
             first = s
         else:
             print(format_paired(s, first), flush=True)
+    return 0
+
+
+def _add_threshold(p: argparse.ArgumentParser) -> None:
+    p.add_argument("weights", help="weights file or training checkpoint")
+    p.add_argument(
+        "--data",
+        action="append",
+        required=True,
+        help="dataset made by `banet generate` (repeat to pool several; never the test set)",
+    )
+    p.add_argument(
+        "--split",
+        action="append",
+        choices=SPLITS,
+        help="which of its samples: once for every --data, or once per --data (default: val)",
+    )
+    p.add_argument("--limit", type=int, default=None, help="only the first N samples of each")
+    p.add_argument("--device", choices=("cpu", "cuda"), default="cpu", help="network device")
+    p.add_argument("--precision", choices=PRECISIONS, default="auto", help=_PRECISION_HELP)
+    p.add_argument("--symmetric", action="store_true", help=_SYMMETRIC_HELP)
+    p.add_argument("--batch-size", type=int, default=8, help="items per network call")
+    p.add_argument("--out", metavar="FILE", help="also write the table to this markdown file")
+
+
+def _run_threshold(args: argparse.Namespace) -> int:
+    from banet.score import load_split
+    from banet.threshold import RESAMPLES, format_scan, scan_thresholds
+    from dissect_env.fileio import atomic_write_text
+
+    if not os.path.isfile(args.weights):
+        raise FileNotFoundError(f"weights: no file {args.weights}")
+    splits = args.split or ["val"]
+    if len(splits) == 1:
+        splits = splits * len(args.data)
+    if len(splits) != len(args.data):
+        raise ValueError(
+            f"split: expected one --split or one per --data ({len(args.data)}), got {len(splits)}"
+        )
+    scan, parts = None, []
+    for data, split in zip(args.data, splits, strict=True):
+        inputs, labels = load_split(data, split, args.limit)
+        part = scan_thresholds(args.weights, inputs, labels, **_network_options(args))
+        del inputs, labels
+        parts.append(f"{part.dsc.shape[1]} {split} samples of {data}")
+        scan = part if scan is None else scan.merged(part)
+    mode = "8-symmetry average" if args.symmetric else "one pass"
+    text = (
+        f"banet threshold: {args.weights}, {mode}, on {'; '.join(parts)}\n\n"
+        f"{format_scan(scan)}\nchosen: {scan.best:.2f} (the highest median DSC among the "
+        f"thresholds that beat 0.5 in at least 95 % of {RESAMPLES} paired bootstrap "
+        "resamples; 0.5 if none)\n"
+    )
+    print(text, end="")
+    if args.out:
+        atomic_write_text(args.out, text)
     return 0
 
 
@@ -710,6 +775,11 @@ SUBCOMMANDS: dict[
         "Table II: the paper's phantom experiment in simulation (DSC, TPR, AVE, AVE Same)",
         _add_phantoms,
         _run_phantoms,
+    ),
+    "threshold": (
+        "the decision threshold of a weights file, chosen on held-out data (for the model card)",
+        _add_threshold,
+        _run_threshold,
     ),
     "train": ("train the BA-Net UNet (checkpoints, --resume, CSV log)", _add_train, _run_train),
     "widen": (

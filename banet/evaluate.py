@@ -126,21 +126,23 @@ def evaluate(
     device: str = "cpu",
     workers: int = 1,
     limit: int | None = None,
-    threshold: float = 0.5,
+    threshold: float | None = None,
     precision: str = "auto",
     symmetric: bool = False,
     progress: bool = True,
 ) -> list[SampleScores]:
     """Scores of every test sample (the first `limit` if given): a node or cell counts as
-    predicted attached at a probability of at least `threshold`; `precision` and `symmetric`
-    as in `AttachmentPredictor.from_pretrained`."""
+    predicted attached at a probability of at least `threshold` (default: the model's, as
+    `AttachmentPredictor.threshold`); `precision` and `symmetric` as in
+    `AttachmentPredictor.from_pretrained`."""
     from tqdm import tqdm
 
     from banet.predict import AttachmentPredictor
 
-    check_threshold(threshold)
+    if threshold is not None:
+        check_threshold(threshold)
     predictor = AttachmentPredictor.from_pretrained(
-        weights, device=device, precision=precision, symmetric=symmetric
+        weights, device=device, precision=precision, symmetric=symmetric, threshold=threshold
     )
     ds = open_dataset(test_dir)
     n = len(ds) if limit is None else min(limit, len(ds))
@@ -157,8 +159,8 @@ def evaluate(
             (
                 str(test_dir),
                 i,
-                p.probabilities >= threshold,
-                (p.grid >= threshold).astype(np.uint8),
+                p.attached_nodes(),
+                p.attached_grid().astype(np.uint8),
                 predictor.grid.to_dict(),
                 "cpu",
             )
@@ -201,15 +203,21 @@ def table_rows(scores: list[SampleScores]) -> dict[str, dict[str, str]]:
     return rows
 
 
-def markdown_report(scores: list[SampleScores], title: str = "BA-Net on the test set") -> str:
-    """Table I laid out as in the paper, with the paper's values beside ours."""
+def markdown_report(
+    scores: list[SampleScores],
+    title: str = "BA-Net on the test set",
+    threshold: float | None = None,
+) -> str:
+    """Table I laid out as in the paper, with the paper's values beside ours; `threshold`, if
+    given, is named as the network's decision threshold."""
     rows = table_rows(scores)
     disp = np.median([s.grasp_displacement for s in scores])
+    cut = "" if threshold is None else f" Attached: probability >= {threshold:.2f}."
     lines = [
         f"### {title}",
         "",
         f"{len(scores)} test samples, median grasp displacement {disp:.1f} mm (paper 38.8); "
-        f"TestV = visible part below {TESTV_VISIBLE:.0%}. Median (25th-75th percentile).",
+        f"TestV = visible part below {TESTV_VISIBLE:.0%}. Median (25th-75th percentile).{cut}",
         "",
         "| | DSC | TPR [%] | AVE [mm] | MVE [mm] | n | failed solves | paper DSC | "
         "paper TPR [%] | paper AVE [mm] |",
@@ -238,12 +246,15 @@ def sample_columns(scores: list[SampleScores]) -> dict[str, np.ndarray]:
     return cols
 
 
-def write_report(scores: list[SampleScores], out: str | os.PathLike) -> Path:
-    """Write the markdown table, the per-sample CSV and the Test row by sample difficulty
-    (`banet.breakdown`, ``breakdown.md``) under `out`; returns the table's path."""
+def write_report(
+    scores: list[SampleScores], out: str | os.PathLike, threshold: float | None = None
+) -> Path:
+    """Write the markdown table (`markdown_report`), the per-sample CSV and the Test row by
+    sample difficulty (`banet.breakdown`, ``breakdown.md``) under `out`; returns the table's
+    path."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(out / "table1.md", markdown_report(scores))
+    atomic_write_text(out / "table1.md", markdown_report(scores, threshold=threshold))
     cols = sample_columns(scores)
     fmt = {"index": "d", "visible_fraction": ".4f", "grasp_displacement_mm": ".3f"}
     lines = [",".join(cols)]

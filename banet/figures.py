@@ -18,7 +18,7 @@ def draw_fig4(
     predictor: AttachmentPredictor,
     indices: list[int],
     out: str | os.PathLike,
-    threshold: float = 0.5,
+    threshold: float | None = None,
 ) -> Path:
     """One column per sample. Rows: rest (blue) / deformed (pink) / visible (red wireframe);
     voxelized rest surface (sdf < voxel) with ground-truth (red) and predicted (yellow)
@@ -56,7 +56,7 @@ def draw_fig4(
         g = voxelize(mesh, np.zeros_like(truth), np.zeros(mesh.num_nodes, bool), predictor.grid)[0]
         inside = g < predictor.grid.voxel_size
         label = raw["label"][0].astype(bool)
-        guess = pred.grid >= threshold
+        guess = pred.attached_grid(threshold)
         for mask, color, size in (
             (inside & ~label & ~guess, (0.45, 0.6, 0.95, 0.05), 4),
             (label, (0.9, 0.1, 0.1, 0.8), 10),

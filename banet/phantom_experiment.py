@@ -137,7 +137,8 @@ class ExperimentConfig:
         twin_gravity: the twin applies gravity (it never has the board).
         port: the PSM's remote centre of motion in the board frame (m).
         noise: apply the D435 depth error model (else the ideal ray-cast depth).
-        threshold: probability at or above which a node or cell is predicted attached.
+        threshold: probability at or above which a node or cell is predicted attached (None:
+            the model's decision threshold, `AttachmentPredictor.threshold`).
         seed: base seed of the depth noise.
     """
 
@@ -159,7 +160,7 @@ class ExperimentConfig:
     twin_gravity: bool = True
     port: tuple[float, float, float] = (0.06, -0.10, 0.17)
     noise: bool = True
-    threshold: float = 0.5
+    threshold: float | None = None
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -192,7 +193,8 @@ class ExperimentConfig:
         for name in ("reality_model", "twin_model"):
             if getattr(self, name) not in MODELS:
                 raise ValueError(f"{name}: expected one of {MODELS}, got {getattr(self, name)!r}")
-        check_threshold(self.threshold)
+        if self.threshold is not None:
+            check_threshold(self.threshold)
         if len(self.port) != 3 or not all(math.isfinite(float(v)) for v in self.port):
             raise ValueError(f"port: expected 3 finite coordinates (m), got {self.port!r}")
         if not isinstance(self.seed, int) or self.seed < 0:
@@ -741,7 +743,7 @@ def run_group(
                 if not m.any():
                     rec["status"] = "nothing_matched"
                 pred = predictor.predict(mesh, m & surface, corr.displacement)
-                pred_grid = pred.grid >= cfg.threshold
+                pred_grid = pred.attached_grid(cfg.threshold)
                 fixed = pred.attached_nodes(cfg.threshold, mesh)
                 rec["dsc"], rec["tpr"] = _grid_scores(pred_grid, label)
                 rec["predicted_nodes"] = int(fixed.sum())
@@ -959,6 +961,11 @@ def run_experiment(
     if weights is not None and not Path(weights).is_file():
         raise FileNotFoundError(f"weights: no weights file at {weights}")
     log = log or (lambda text: None)
+    if cfg.threshold is None:  # the model's, resolved here so that the cache fingerprints it
+        from banet.predict import DEFAULT_THRESHOLD, model_threshold
+
+        cut = DEFAULT_THRESHOLD if random_weights else model_threshold(weights)
+        cfg = dataclasses.replace(cfg, threshold=cut)
     start = time.perf_counter()
     groups = experiment_grid(cfg)
     wid = weights_id(weights, random_weights, cfg.seed)

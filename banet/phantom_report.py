@@ -173,7 +173,8 @@ def markdown_report(result: ExperimentResult) -> str:
         f"{len(cfg.lifts)} lifts ({cfg.lift_step * 1e3:.0f}-{cfg.max_lift * 1e3:.0f} mm) x "
         f"{len(cfg.starts)} starts = {n_cases} acquisitions per mode; "
         f"{result.seconds:.1f} s with {result.workers} worker(s)"
-        f"{_reuse_note(result)}. Weights: {result.weights}.",
+        f"{_reuse_note(result)}. Weights: {result.weights}"
+        f"{'' if cfg.threshold is None else f', attached at probability >= {cfg.threshold:.2f}'}.",
         rest_summary(result),
         f"Reality: {cfg.reality_model}, board/capsule contact, gravity; twin: {cfg.twin_model}, "
         f"no board{', gravity' if cfg.twin_gravity else ''}. "

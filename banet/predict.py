@@ -4,7 +4,8 @@
 checkpoint), and `predict` runs the whole chain the paper times: voxelization on the grid
 placed by `GridSpec`'s rule, host-to-device copy, the UNet, and the inverse map from the grid
 back to the rest nodes (trilinear). The per-node probabilities become boundary conditions with
-`attached_nodes` (threshold) or as weights. ``symmetric=True`` averages the network over the
+`attached_nodes` (at the model's decision threshold: its card's, chosen on held-out data by
+`banet threshold`, else 0.5) or as weights. ``symmetric=True`` averages the network over the
 grid's 8 symmetries (`banet.symmetry`): more accurate, 8 times the network's time.
 """
 
@@ -22,6 +23,7 @@ import numpy as np
 import torch
 
 from banet.grid import GridSpec
+from banet.metrics import check_threshold
 from banet.model import load_weights, optimize_for_inference
 from banet.symmetry import symmetric_probabilities
 from banet.voxelize import grid_to_nodes, voxelize
@@ -30,6 +32,9 @@ from dissect_env.tissue.mesh import TetMesh
 SHIPPED_WEIGHTS = "banet_default.pt"
 SHIPPED_CARD = "banet_default.json"
 """The model card beside the weights: sha256, model and grid config, data version, Table I."""
+
+DEFAULT_THRESHOLD = 0.5
+"""The decision threshold of weights whose card names none (any file but the shipped one)."""
 
 
 @dataclass(frozen=True)
@@ -42,16 +47,48 @@ class Prediction:
     """(R, R, R) float32 probabilities on the input grid."""
     seconds: float
     """Wall time of the whole prediction (voxelization, copies, network, inverse map)."""
+    threshold: float = DEFAULT_THRESHOLD
+    """The predictor's decision threshold: the default of `attached_nodes` and `attached_grid`."""
 
-    def attached_nodes(self, threshold: float = 0.5, mesh: TetMesh | None = None) -> np.ndarray:
-        """(N,) bool: nodes predicted attached; restricted to surface nodes when `mesh` is given."""
-        mask = self.probabilities >= threshold
+    def attached_nodes(
+        self, threshold: float | None = None, mesh: TetMesh | None = None
+    ) -> np.ndarray:
+        """(N,) bool: nodes predicted attached (probability >= `threshold`, default the
+        predictor's); restricted to surface nodes when `mesh` is given."""
+        mask = self.probabilities >= self._cut(threshold)
         return mask & mesh.surface_mask() if mesh is not None else mask
+
+    def attached_grid(self, threshold: float | None = None) -> np.ndarray:
+        """(R, R, R) bool: cells predicted attached (as `attached_nodes`)."""
+        return self.grid >= self._cut(threshold)
+
+    def _cut(self, threshold: float | None) -> float:
+        if threshold is None:
+            return self.threshold
+        if not 0.0 <= threshold <= 1.0:  # 0 and 1 allowed here: every node, or certain ones
+            raise ValueError(f"threshold: expected a probability in [0, 1], got {threshold}")
+        return threshold
+
+
+def card_threshold(card: dict, symmetric: bool) -> float:
+    """The decision threshold a model card names for one pass or the 8-symmetry average
+    (`decision_threshold`, written by `python -m banet.ship --threshold`), else 0.5."""
+    entry = card.get("decision_threshold") or {}
+    value = entry.get("symmetric" if symmetric else "one_pass")
+    return DEFAULT_THRESHOLD if value is None else check_threshold(float(value))
 
 
 def shipped_weights_path() -> Path:
     """Path of the weights shipped in the package (may not exist in a source checkout)."""
     return Path(str(resources.files("banet") / "weights" / SHIPPED_WEIGHTS))
+
+
+def _has_card(path: Path) -> bool:
+    """Whether a model card written for this very file (`banet.ship`) lies beside it."""
+    card_path = path.with_name(SHIPPED_CARD)
+    if path.name != SHIPPED_WEIGHTS or not card_path.is_file():
+        return False
+    return json.loads(card_path.read_text()).get("file") == path.name
 
 
 def _verify_shipped(path: Path) -> dict:
@@ -67,6 +104,29 @@ def _verify_shipped(path: Path) -> dict:
     return card
 
 
+def resolve_weights(path: str | os.PathLike | None = None) -> tuple[Path, dict]:
+    """The weights file to load (the shipped one for None) and its verified model card: the
+    shipped card, or one `banet.ship` wrote beside this very file; {} for any other file."""
+    if path is None:
+        path = shipped_weights_path()
+        if not path.is_file():
+            raise FileNotFoundError(
+                f"path: no shipped weights at {path}; pass a checkpoint "
+                f"path (banet train writes best.pt)"
+            )
+        return path, _verify_shipped(path)
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"path: no weights file at {path}")
+    return path, _verify_shipped(path) if _has_card(path) else {}
+
+
+def model_threshold(path: str | os.PathLike | None = None, symmetric: bool = False) -> float:
+    """The decision threshold `AttachmentPredictor.from_pretrained(path)` would use, read from
+    the card alone (no network loaded)."""
+    return card_threshold(resolve_weights(path)[1], symmetric)
+
+
 class AttachmentPredictor:
     """A loaded BA-Net with its grid, ready to predict on one device."""
 
@@ -78,11 +138,18 @@ class AttachmentPredictor:
         precision: str = "auto",
         card: dict | None = None,
         symmetric: bool = False,
+        threshold: float | None = None,
     ):
         self.device = torch.device(device)
         self.grid = grid
         self.card = card or {}
         self.symmetric = bool(symmetric)
+        self.threshold = (
+            card_threshold(self.card, self.symmetric)
+            if threshold is None
+            else check_threshold(threshold)
+        )
+        """Decision threshold of its predictions: `threshold`, else the card's, else 0.5."""
         self.net = optimize_for_inference(model, self.device, precision=precision)
 
     @classmethod
@@ -92,33 +159,24 @@ class AttachmentPredictor:
         device: str = "cpu",
         precision: str = "auto",
         symmetric: bool = False,
+        threshold: float | None = None,
     ) -> AttachmentPredictor:
         """Load the shipped model (``path=None``) or a weights file / training checkpoint.
 
         precision: see `banet.model.resolve_precision`; symmetric: average over the grid's
-        8 symmetries (8 network passes).
+        8 symmetries (8 network passes); threshold: decision threshold of the predictions
+        (default: the shipped card's for that mode, 0.5 for other files).
         """
         if device not in ("cpu", "cuda") and not str(device).startswith("cuda:"):
             raise ValueError(f"device: expected 'cpu' or 'cuda', got {device!r}")
         if str(device).startswith("cuda") and not torch.cuda.is_available():
             raise ValueError("device: CUDA requested but torch sees no GPU")
-        card: dict = {}
-        if path is None:
-            path = shipped_weights_path()
-            if not path.is_file():
-                raise FileNotFoundError(
-                    f"path: no shipped weights at {path}; pass a checkpoint "
-                    f"path (banet train writes best.pt)"
-                )
-            card = _verify_shipped(path)
-        path = Path(path)
-        if not path.is_file():
-            raise FileNotFoundError(f"path: no weights file at {path}")
+        path, card = resolve_weights(path)
         model, extra = load_weights(path, device="cpu")
         grid = GridSpec.from_dict(card["grid"]) if "grid" in card else GridSpec()
         if grid.resolution % (2 ** (len(model.config.widths) - 1)):
             raise ValueError(f"path: grid resolution {grid.resolution} does not suit the model")
-        return cls(model, grid, device, precision, card or extra, symmetric)
+        return cls(model, grid, device, precision, card or extra, symmetric, threshold)
 
     def _network(self, grids: np.ndarray) -> np.ndarray:
         x = torch.from_numpy(np.ascontiguousarray(grids, dtype=np.float32))
@@ -157,5 +215,6 @@ class AttachmentPredictor:
         ]
         seconds = (time.perf_counter() - start) / len(items)
         return [
-            Prediction(np.clip(n, 0.0, 1.0), p, seconds) for n, p in zip(nodes, prob, strict=True)
+            Prediction(np.clip(n, 0.0, 1.0), p, seconds, self.threshold)
+            for n, p in zip(nodes, prob, strict=True)
         ]

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import os
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -60,6 +61,31 @@ def load_split(
     return x, y.bool()
 
 
+def batch_probabilities(
+    weights: str | os.PathLike,
+    inputs: torch.Tensor,
+    device: str = "cpu",
+    precision: str = "auto",
+    symmetric: bool = False,
+    batch_size: int = 8,
+) -> Iterator[tuple[int, torch.Tensor]]:
+    """(first item's index, probabilities on `device`) of one weights file (or training
+    checkpoint) on stacked inputs, `batch_size` items at a time, in float32 arithmetic."""
+    if batch_size < 1:
+        raise ValueError(f"batch_size: expected at least 1, got {batch_size}")
+    model, _ = load_weights(weights)
+    if model.config.in_channels != inputs.shape[1]:
+        raise ValueError(
+            f"weights: {weights} expects {model.config.in_channels}-channel inputs, the data "
+            f"holds {inputs.shape[1]}"
+        )
+    net = optimize_for_inference(model, device, precision)
+    with strict_float32(), torch.inference_mode():
+        for i in range(0, len(inputs), batch_size):
+            x = inputs[i : i + batch_size].to(device, torch.float32)
+            yield i, symmetric_probabilities(net, x) if symmetric else torch.sigmoid(net(x))
+
+
 def score_weights(
     weights: str | os.PathLike,
     inputs: torch.Tensor,
@@ -71,26 +97,14 @@ def score_weights(
     threshold: float = 0.5,
 ) -> WeightScores:
     """Scores of one weights file (or training checkpoint) on stacked inputs and labels."""
-    if batch_size < 1:
-        raise ValueError(f"batch_size: expected at least 1, got {batch_size}")
     check_threshold(threshold)
     if len(inputs) != len(labels):
         raise ValueError(f"inputs and labels: {len(inputs)} against {len(labels)} items")
     start = time.perf_counter()
-    model, _ = load_weights(weights)
-    if model.config.in_channels != inputs.shape[1]:
-        raise ValueError(
-            f"weights: {weights} expects {model.config.in_channels}-channel inputs, the data "
-            f"holds {inputs.shape[1]}"
-        )
-    net = optimize_for_inference(model, device, precision)
     counts = []
-    with strict_float32(), torch.inference_mode():
-        for i in range(0, len(inputs), batch_size):
-            x = inputs[i : i + batch_size].to(device, torch.float32)
-            prob = symmetric_probabilities(net, x) if symmetric else torch.sigmoid(net(x))
-            pred = (prob >= threshold).cpu().numpy()
-            counts.append(confusion_counts(pred, labels[i : i + batch_size].numpy()))
+    for i, prob in batch_probabilities(weights, inputs, device, precision, symmetric, batch_size):
+        pred = (prob >= threshold).cpu().numpy()
+        counts.append(confusion_counts(pred, labels[i : i + len(prob)].numpy()))
     tp, fp, fn = (np.concatenate(c) for c in zip(*counts, strict=True))
     return WeightScores(
         str(weights),

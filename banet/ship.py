@@ -6,7 +6,12 @@ they came from (the datasets' manifests, summarized), how they were trained and 
 scored on the test set.
 
     python -m banet.ship --weights best.pt --train-manifest train/manifest.json \
-        --test-manifest test/manifest.json --table table1.md [--out banet/weights]
+        --test-manifest test/manifest.json --table table1.md [--out banet/weights] \
+        [--threshold T --symmetric-threshold T8 --threshold-source "..."]
+
+The decision thresholds (`banet threshold` on held-out data, never the test set) become the
+defaults of `AttachmentPredictor` for one pass and for the 8-symmetry average; without them
+both are 0.5.
 """
 
 from __future__ import annotations
@@ -50,8 +55,19 @@ def ship(
     table: str | os.PathLike,
     out_dir: str | os.PathLike,
     notes: str = "",
+    threshold: float | None = None,
+    symmetric_threshold: float | None = None,
+    threshold_source: str = "",
 ) -> Path:
-    """Write `SHIPPED_WEIGHTS` (float32) and its card into `out_dir`; returns the card's path."""
+    """Write `SHIPPED_WEIGHTS` (float32) and its card into `out_dir`; returns the card's path.
+    `threshold` and `symmetric_threshold` (None: 0.5) are the decision thresholds for one pass
+    and the 8-symmetry average; `threshold_source` says what data chose them."""
+    for name, value in (("threshold", threshold), ("symmetric_threshold", symmetric_threshold)):
+        if value is not None and not 0.0 < value < 1.0:
+            raise ValueError(f"{name}: expected a probability in (0, 1), got {value}")
+    chosen = {"one_pass": threshold, "symmetric": symmetric_threshold}
+    if any(v is not None for v in chosen.values()) and not threshold_source.strip():
+        raise ValueError("threshold_source: name the held-out data the thresholds were chosen on")
     paths = {
         "weights": Path(weights),
         "train_manifest": Path(train_manifest),
@@ -82,6 +98,10 @@ def ship(
         "table1": paths["table"].read_text(),
         "notes": notes,
     }
+    if any(v is not None for v in chosen.values()):
+        card["decision_threshold"] = {k: v for k, v in chosen.items() if v is not None} | {
+            "chosen_on": threshold_source
+        }
     card_path = out / SHIPPED_CARD
     atomic_write_text(card_path, json.dumps(card, indent=1) + "\n")
     return card_path
@@ -95,9 +115,22 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--table", required=True, help="table1.md written by banet evaluate")
     p.add_argument("--out", default=str(Path(__file__).parent / "weights"), help="output folder")
     p.add_argument("--notes", default="", help="free text kept in the card (where it was trained)")
+    p.add_argument("--threshold", type=float, help="one-pass decision threshold (default 0.5)")
+    p.add_argument(
+        "--symmetric-threshold", type=float, help="8-symmetry decision threshold (default 0.5)"
+    )
+    p.add_argument("--threshold-source", default="", help="the held-out data that chose them")
     args = p.parse_args(argv)
     card = ship(
-        args.weights, args.train_manifest, args.test_manifest, args.table, args.out, args.notes
+        args.weights,
+        args.train_manifest,
+        args.test_manifest,
+        args.table,
+        args.out,
+        args.notes,
+        args.threshold,
+        args.symmetric_threshold,
+        args.threshold_source,
     )
     print(f"wrote {card} and {card.with_name(SHIPPED_WEIGHTS)}")
     return 0

@@ -34,3 +34,15 @@ def two_torch_threads():
     torch.set_num_threads(2)
     yield
     torch.set_num_threads(old)
+
+
+@pytest.fixture(scope="session")
+def three_sample_dataset(tmp_path_factory):
+    """A 3-sample dataset of small tissues (seed 5, shards of 2) for scoring weights."""
+    from small_samples import SMALL
+
+    import banet.generate as gen
+
+    out = tmp_path_factory.mktemp("three_samples")
+    gen.generate(out, 3, seed=5, config=SMALL, shard_size=2, progress=False)
+    return out

@@ -5,9 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from small_samples import SMALL
 
-import banet.generate as gen
 from banet.cli import main
 from banet.data import open_dataset
 from banet.metrics import dice_score, true_positive_rate
@@ -18,11 +16,9 @@ pytestmark = pytest.mark.usefixtures("two_torch_threads")
 TINY = UNetConfig(widths=(4, 8), convs=(1, 1))
 
 
-@pytest.fixture(scope="module")
-def dataset(tmp_path_factory):
-    out = tmp_path_factory.mktemp("ds")
-    gen.generate(out, 3, seed=5, config=SMALL, shard_size=2, progress=False)
-    return out
+@pytest.fixture
+def dataset(three_sample_dataset):
+    return three_sample_dataset
 
 
 def _weights(path, bias: float | None = None, seed: int = 0):
