@@ -5,10 +5,10 @@ median DSC can peak lower or higher. The scan runs the network once per item (8 
 `symmetric`) and scores every candidate threshold on the same probabilities. Near its peak the
 median DSC is flat to within its sampling noise, and the top of a noisy plateau is no better
 than 0.5 on new data (on 2026-12-22 the plain argmax, 0.60 for the 8-symmetry average, cost
-2.6 TPR points and 0.24 mm AVE on the test set for no DSC gain). So a threshold replaces 0.5
-only where it beats 0.5 in at least `CONFIDENCE` of paired bootstrap resamples of the samples;
-among those, the one with the highest median DSC wins (ties: nearest 0.5). The choice goes into
-the model card (`python -m banet.ship --threshold`), which makes it the default of
+2.6 TPR points and 0.24 mm AVE on the test set against 0.45, for no DSC gain). So a threshold
+replaces 0.5 only where it beats 0.5 in at least `CONFIDENCE` of paired bootstrap resamples of
+the samples; among those, the one with the highest median DSC wins (ties: nearest 0.5). The
+choice goes into the model card (`python -m banet.ship --threshold`), which makes it the default of
 `AttachmentPredictor` and of `banet evaluate`.
 """
 
