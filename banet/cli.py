@@ -401,14 +401,13 @@ def _add_evaluate(p: argparse.ArgumentParser) -> None:
 
 def _run_evaluate(args: argparse.Namespace) -> int:
     from banet.evaluate import evaluate, markdown_report, write_report
-    from banet.predict import AttachmentPredictor
+    from banet.metrics import check_threshold
+    from banet.predict import model_threshold
 
-    predictor = AttachmentPredictor.from_pretrained(
-        args.weights,
-        device=args.device,
-        precision=args.precision,
-        symmetric=args.symmetric,
-        threshold=args.threshold,
+    threshold = (
+        model_threshold(args.weights, args.symmetric)
+        if args.threshold is None
+        else check_threshold(args.threshold)
     )
     scores = evaluate(
         args.test,
@@ -416,18 +415,26 @@ def _run_evaluate(args: argparse.Namespace) -> int:
         device=args.device,
         precision=args.precision,
         symmetric=args.symmetric,
-        threshold=predictor.threshold,
+        threshold=threshold,
         workers=args.workers,
         limit=args.limit,
         progress=not args.no_progress,
     )
-    write_report(scores, args.out, threshold=predictor.threshold)
-    print(markdown_report(scores, threshold=predictor.threshold))
+    write_report(scores, args.out, threshold=threshold)
+    print(markdown_report(scores, threshold=threshold))
     if args.figure_samples > 0:
         from pathlib import Path
 
         from banet.figures import draw_fig4
+        from banet.predict import AttachmentPredictor
 
+        predictor = AttachmentPredictor.from_pretrained(
+            args.weights,
+            device=args.device,
+            precision=args.precision,
+            symmetric=args.symmetric,
+            threshold=threshold,
+        )
         picks = list(range(min(args.figure_samples, len(scores))))
         print(f"wrote {draw_fig4(args.test, predictor, picks, Path(args.out) / 'fig4.png')}")
     return 0
@@ -470,7 +477,12 @@ def _add_score(p: argparse.ArgumentParser) -> None:
     p.add_argument("--precision", choices=PRECISIONS, default="auto", help=_PRECISION_HELP)
     p.add_argument("--symmetric", action="store_true", help=_SYMMETRIC_HELP)
     p.add_argument("--batch-size", type=int, default=8, help="items per network call")
-    p.add_argument("--threshold", type=float, default=0.5, help="probability counted attached")
+    p.add_argument(
+        "--threshold",
+        type=float,
+        default=0.5,
+        help="probability counted attached (0.5 for every file, the model card's is not read)",
+    )
 
 
 def _network_options(args: argparse.Namespace) -> dict:

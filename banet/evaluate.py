@@ -212,7 +212,7 @@ def markdown_report(
     given, is named as the network's decision threshold."""
     rows = table_rows(scores)
     disp = np.median([s.grasp_displacement for s in scores])
-    cut = "" if threshold is None else f" Attached: probability >= {threshold:.2f}."
+    cut = "" if threshold is None else f" Attached: probability >= {threshold:g}."
     lines = [
         f"### {title}",
         "",

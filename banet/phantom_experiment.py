@@ -964,7 +964,10 @@ def run_experiment(
     if cfg.threshold is None:  # the model's, resolved here so that the cache fingerprints it
         from banet.predict import DEFAULT_THRESHOLD, model_threshold
 
-        cut = DEFAULT_THRESHOLD if random_weights else model_threshold(weights)
+        try:
+            cut = DEFAULT_THRESHOLD if random_weights else model_threshold(weights)
+        except (ValueError, FileNotFoundError) as e:
+            raise type(e)(f"weights: {str(e).removeprefix('path: ')}") from e
         cfg = dataclasses.replace(cfg, threshold=cut)
     start = time.perf_counter()
     groups = experiment_grid(cfg)

@@ -174,7 +174,7 @@ def markdown_report(result: ExperimentResult) -> str:
         f"{len(cfg.starts)} starts = {n_cases} acquisitions per mode; "
         f"{result.seconds:.1f} s with {result.workers} worker(s)"
         f"{_reuse_note(result)}. Weights: {result.weights}"
-        f"{'' if cfg.threshold is None else f', attached at probability >= {cfg.threshold:.2f}'}.",
+        f"{'' if cfg.threshold is None else f', attached at probability >= {cfg.threshold:g}'}.",
         rest_summary(result),
         f"Reality: {cfg.reality_model}, board/capsule contact, gravity; twin: {cfg.twin_model}, "
         f"no board{', gravity' if cfg.twin_gravity else ''}. "

@@ -73,9 +73,16 @@ class Prediction:
 def card_threshold(card: dict, symmetric: bool) -> float:
     """The decision threshold a model card names for one pass or the 8-symmetry average
     (`decision_threshold`, written by `python -m banet.ship --threshold`), else 0.5."""
-    entry = card.get("decision_threshold") or {}
-    value = entry.get("symmetric" if symmetric else "one_pass")
-    return DEFAULT_THRESHOLD if value is None else check_threshold(float(value))
+    key = "symmetric" if symmetric else "one_pass"
+    value = (card.get("decision_threshold") or {}).get(key)
+    if value is None:
+        return DEFAULT_THRESHOLD
+    if not 0.0 < float(value) < 1.0:
+        raise ValueError(
+            f"path: the model card's decision_threshold.{key}: expected a probability in (0, 1), "
+            f"got {value}"
+        )
+    return float(value)
 
 
 def shipped_weights_path() -> Path:
@@ -88,7 +95,10 @@ def _has_card(path: Path) -> bool:
     card_path = path.with_name(SHIPPED_CARD)
     if path.name != SHIPPED_WEIGHTS or not card_path.is_file():
         return False
-    return json.loads(card_path.read_text()).get("file") == path.name
+    try:
+        return json.loads(card_path.read_text()).get("file") == path.name
+    except (json.JSONDecodeError, AttributeError) as e:
+        raise ValueError(f"path: the model card {card_path} beside it is not valid: {e}") from e
 
 
 def _verify_shipped(path: Path) -> dict:

@@ -80,10 +80,13 @@ def batch_probabilities(
             f"holds {inputs.shape[1]}"
         )
     net = optimize_for_inference(model, device, precision)
-    with strict_float32(), torch.inference_mode():
-        for i in range(0, len(inputs), batch_size):
+    for i in range(0, len(inputs), batch_size):
+        # the modes are entered per batch, so that the caller's code between yields runs
+        # outside them
+        with strict_float32(), torch.inference_mode():
             x = inputs[i : i + batch_size].to(device, torch.float32)
-            yield i, symmetric_probabilities(net, x) if symmetric else torch.sigmoid(net(x))
+            prob = symmetric_probabilities(net, x) if symmetric else torch.sigmoid(net(x))
+        yield i, prob
 
 
 def score_weights(

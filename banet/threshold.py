@@ -85,7 +85,8 @@ def choose_threshold(
     confidence: float = CONFIDENCE,
 ) -> float:
     """Among the thresholds that beat `REFERENCE` in at least `confidence` of the resamples,
-    the one of the highest median DSC (among equal ones, the nearest to 0.5); else 0.5."""
+    the one of the highest median DSC (among equal ones, the nearest to 0.5, and of two equally
+    near the lower); else 0.5."""
     t = np.asarray(thresholds, dtype=np.float64)
     d = np.asarray(median_dsc, dtype=np.float64)
     w = np.asarray(win_rate, dtype=np.float64)

@@ -124,7 +124,7 @@ def test_predictions_cut_at_the_predictors_threshold():
     assert card_threshold({}, symmetric=False) == 0.5
     card = {"decision_threshold": {"one_pass": 0.35, "chosen_on": "x"}}
     assert card_threshold(card, False) == 0.35 and card_threshold(card, True) == 0.5
-    with pytest.raises(ValueError, match="threshold"):
+    with pytest.raises(ValueError, match=r"path: the model card's decision_threshold\.symmetric"):
         card_threshold({"decision_threshold": {"symmetric": 2.0}}, True)
 
 
@@ -132,6 +132,15 @@ def _manifest(path, seed, count):
     shards = [{"file": "s.zip", "count": count, "dropped": 0, "sha256": "0" * 64}]
     path.write_text(json.dumps({"seed": seed, "config": {}, "schema_version": 1, "shards": shards}))
     return path
+
+
+def _ship_tiny(tmp_path, **thresholds):
+    """(plain weights file, the same shipped by `banet.ship` with `thresholds` in its card)."""
+    w = _weights(tmp_path / "best.pt", config=UNetConfig(widths=(4, 8, 8, 8, 8)))
+    (tmp_path / "table1.md").write_text("| | DSC |\n")
+    inputs = (w, _manifest(tmp_path / "a.json", 1, 4), _manifest(tmp_path / "b.json", 2, 3))
+    card = ship(*inputs, tmp_path / "table1.md", tmp_path / "w", **thresholds)
+    return w, card.with_name(SHIPPED_WEIGHTS)
 
 
 def test_shipped_card_thresholds_are_the_predictors_default(tmp_path):
@@ -186,3 +195,35 @@ def test_phantom_experiment_fingerprints_the_models_threshold(tmp_path, monkeypa
     assert pe.run_experiment(cfg, weights=w, mode="oracle").config.threshold == 0.5
     given = cfg.replace(threshold=0.4)
     assert pe.run_experiment(given, weights=w, mode="oracle").config.threshold == 0.4
+
+
+def test_evaluate_cuts_at_the_cards_threshold_and_says_so(three_sample_dataset, tmp_path):
+    w, shipped = _ship_tiny(tmp_path, threshold=0.35, threshold_source="h")
+    args = ["evaluate", "--test", str(three_sample_dataset), "--weights", str(shipped)]
+    args += ["--limit", "1", "--figure-samples", "0", "--no-progress"]
+    assert main([*args, "--out", str(tmp_path / "card")]) == 0
+    assert "Attached: probability >= 0.35." in (tmp_path / "card" / "table1.md").read_text()
+    assert main([*args, "--out", str(tmp_path / "given"), "--threshold", "0.6"]) == 0
+    assert "Attached: probability >= 0.6." in (tmp_path / "given" / "table1.md").read_text()
+    from banet.evaluate import evaluate
+
+    by_card = evaluate(three_sample_dataset, shipped, limit=1, progress=False)
+    by_hand = evaluate(three_sample_dataset, w, limit=1, threshold=0.35, progress=False)
+    for a, b in zip(by_card, by_hand, strict=True):  # the same weights cut at the same place
+        assert a.dsc == b.dsc and a.tpr == b.tpr
+        np.testing.assert_equal([a.ave, a.mve], [b.ave, b.mve])  # NaN (a failed solve) alike
+    by_default = evaluate(three_sample_dataset, w, limit=1, progress=False)
+    assert by_default[0].dsc["Test"] != by_card[0].dsc["Test"]  # 0.5 cuts elsewhere
+
+
+def test_phantom_experiment_uses_the_cards_threshold(tmp_path, monkeypatch):
+    import banet.phantom_experiment as pe
+
+    monkeypatch.setattr(pe, "experiment_grid", lambda cfg: [])
+    _, shipped = _ship_tiny(tmp_path, threshold=0.35, threshold_source="h")
+    cfg = pe.ExperimentConfig(phantoms=("circle",))
+    assert pe.run_experiment(cfg, weights=shipped, mode="oracle").config.threshold == 0.35
+    card = shipped.with_name("banet_default.json")
+    card.write_text(card.read_text().replace('"one_pass": 0.35', '"one_pass": 1.5'))
+    with pytest.raises(ValueError, match=r"weights: the model card's decision_threshold\.one_pass"):
+        pe.run_experiment(cfg, weights=shipped, mode="oracle")
