@@ -401,14 +401,11 @@ def _add_evaluate(p: argparse.ArgumentParser) -> None:
 
 def _run_evaluate(args: argparse.Namespace) -> int:
     from banet.evaluate import evaluate, markdown_report, write_report
-    from banet.metrics import check_threshold
     from banet.predict import model_threshold
 
-    threshold = (
-        model_threshold(args.weights, args.symmetric)
-        if args.threshold is None
-        else check_threshold(args.threshold)
-    )
+    threshold = args.threshold
+    if threshold is None:
+        threshold = model_threshold(args.weights, args.symmetric)
     scores = evaluate(
         args.test,
         args.weights,
@@ -538,7 +535,7 @@ def _add_threshold(p: argparse.ArgumentParser) -> None:
 
 def _run_threshold(args: argparse.Namespace) -> int:
     from banet.score import load_split
-    from banet.threshold import RESAMPLES, format_scan, scan_thresholds
+    from banet.threshold import format_scan, scan_thresholds
     from dissect_env.fileio import atomic_write_text
 
     if not os.path.isfile(args.weights):
@@ -558,12 +555,7 @@ def _run_threshold(args: argparse.Namespace) -> int:
         parts.append(f"{part.dsc.shape[1]} {split} samples of {data}")
         scan = part if scan is None else scan.merged(part)
     mode = "8-symmetry average" if args.symmetric else "one pass"
-    text = (
-        f"banet threshold: {args.weights}, {mode}, on {'; '.join(parts)}\n\n"
-        f"{format_scan(scan)}\nchosen: {scan.best:.2f} (the highest median DSC among the "
-        f"thresholds that beat 0.5 in at least 95 % of {RESAMPLES} paired bootstrap "
-        "resamples; 0.5 if none)\n"
-    )
+    text = f"banet threshold: {args.weights}, {mode}, on {'; '.join(parts)}\n\n{format_scan(scan)}"
     print(text, end="")
     if args.out:
         atomic_write_text(args.out, text)

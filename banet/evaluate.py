@@ -25,7 +25,7 @@ import numpy as np
 from banet.breakdown import breakdown_report, read_samples
 from banet.data import material_of, open_dataset
 from banet.grid import GridSpec
-from banet.metrics import check_threshold, dice_score, median_iqr_text, true_positive_rate
+from banet.metrics import dice_score, median_iqr_text, true_positive_rate
 from banet.voxelize import label_grid
 from dissect_env.fileio import atomic_write_text
 from dissect_env.sim import Material, StaticSolver, displacement_grasp
@@ -139,8 +139,6 @@ def evaluate(
 
     from banet.predict import AttachmentPredictor
 
-    if threshold is not None:
-        check_threshold(threshold)
     predictor = AttachmentPredictor.from_pretrained(
         weights, device=device, precision=precision, symmetric=symmetric, threshold=threshold
     )

@@ -34,11 +34,12 @@ def binarize(prob: np.ndarray, threshold: float = 0.5) -> np.ndarray:
     return np.asarray(prob) >= check_threshold(threshold)
 
 
-def check_threshold(threshold: float) -> float:
+def check_threshold(threshold: float, name: str = "threshold") -> float:
     """`threshold` if it is a probability in (0, 1) at or above which a cell counts as
-    predicted attached (0 or 1 would make every or no cell attached), else a ValueError."""
+    predicted attached (0 or 1 would make every or no cell attached), else a ValueError that
+    names it as `name`."""
     if not 0.0 < threshold < 1.0:
-        raise ValueError(f"threshold: expected a probability in (0, 1), got {threshold}")
+        raise ValueError(f"{name}: expected a probability in (0, 1), got {threshold}")
     return threshold
 
 

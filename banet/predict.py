@@ -77,12 +77,7 @@ def card_threshold(card: dict, symmetric: bool) -> float:
     value = (card.get("decision_threshold") or {}).get(key)
     if value is None:
         return DEFAULT_THRESHOLD
-    if not 0.0 < float(value) < 1.0:
-        raise ValueError(
-            f"path: the model card's decision_threshold.{key}: expected a probability in (0, 1), "
-            f"got {value}"
-        )
-    return float(value)
+    return check_threshold(float(value), f"path: the model card's decision_threshold.{key}")
 
 
 def shipped_weights_path() -> Path:
@@ -90,28 +85,39 @@ def shipped_weights_path() -> Path:
     return Path(str(resources.files("banet") / "weights" / SHIPPED_WEIGHTS))
 
 
-def _has_card(path: Path) -> bool:
-    """Whether a model card written for this very file (`banet.ship`) lies beside it."""
-    card_path = path.with_name(SHIPPED_CARD)
-    if path.name != SHIPPED_WEIGHTS or not card_path.is_file():
-        return False
+def _read_card(card_path: Path) -> dict:
     try:
-        return json.loads(card_path.read_text()).get("file") == path.name
-    except (json.JSONDecodeError, AttributeError) as e:
-        raise ValueError(f"path: the model card {card_path} beside it is not valid: {e}") from e
+        card = json.loads(card_path.read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"path: the model card {card_path} is not valid: {e}") from e
+    if not isinstance(card, dict):
+        raise ValueError(f"path: the model card {card_path} is not valid: not a JSON object")
+    return card
 
 
-def _verify_shipped(path: Path) -> dict:
-    card_path = path.with_name(SHIPPED_CARD)
-    if not card_path.is_file():
-        raise FileNotFoundError(f"path: no model card {card_path} beside the shipped weights")
-    card = json.loads(card_path.read_text())
+def _verify_shipped(path: Path, card: dict | None = None) -> dict:
+    """The model card beside `path` (`card` if already read), once the weights' SHA-256
+    matches it."""
+    if card is None:
+        card_path = path.with_name(SHIPPED_CARD)
+        if not card_path.is_file():
+            raise FileNotFoundError(f"path: no model card {card_path} beside the shipped weights")
+        card = _read_card(card_path)
     digest = hashlib.sha256(path.read_bytes()).hexdigest()
     if digest != card.get("sha256"):
         raise ValueError(
             f"path: {path} does not match its model card's checksum (corrupt or replaced weights)"
         )
     return card
+
+
+def _card_beside(path: Path) -> dict:
+    """The verified card `banet.ship` wrote beside this very file, or {} if there is none."""
+    card_path = path.with_name(SHIPPED_CARD)
+    if path.name != SHIPPED_WEIGHTS or not card_path.is_file():
+        return {}
+    card = _read_card(card_path)
+    return _verify_shipped(path, card) if card.get("file") == path.name else {}
 
 
 def resolve_weights(path: str | os.PathLike | None = None) -> tuple[Path, dict]:
@@ -128,7 +134,7 @@ def resolve_weights(path: str | os.PathLike | None = None) -> tuple[Path, dict]:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"path: no weights file at {path}")
-    return path, _verify_shipped(path) if _has_card(path) else {}
+    return path, _card_beside(path)
 
 
 def model_threshold(path: str | os.PathLike | None = None, symmetric: bool = False) -> float:

@@ -25,6 +25,7 @@ from pathlib import Path
 import torch
 
 from banet.grid import GridSpec
+from banet.metrics import check_threshold
 from banet.model import load_weights, save_weights
 from banet.predict import SHIPPED_CARD, SHIPPED_WEIGHTS
 from dissect_env.fileio import atomic_write_text
@@ -63,8 +64,8 @@ def ship(
     `threshold` and `symmetric_threshold` (None: 0.5) are the decision thresholds for one pass
     and the 8-symmetry average; `threshold_source` says what data chose them."""
     for name, value in (("threshold", threshold), ("symmetric_threshold", symmetric_threshold)):
-        if value is not None and not 0.0 < value < 1.0:
-            raise ValueError(f"{name}: expected a probability in (0, 1), got {value}")
+        if value is not None:
+            check_threshold(value, name)
     chosen = {"one_pass": threshold, "symmetric": symmetric_threshold}
     if any(v is not None for v in chosen.values()) and not threshold_source.strip():
         raise ValueError("threshold_source: name the held-out data the thresholds were chosen on")

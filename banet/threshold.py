@@ -136,7 +136,8 @@ def scan_thresholds(
 
 
 def format_scan(scan: ThresholdScan) -> str:
-    """The scan as a table, the chosen threshold marked."""
+    """The scan as a table, the chosen threshold marked, then the choice and its rule (the
+    bootstrap run once for both)."""
     wins = scan.win_rate()
     best = choose_threshold(scan.thresholds, scan.median_dsc, wins)
     lines = [
@@ -149,4 +150,10 @@ def format_scan(scan: ThresholdScan) -> str:
             f"| {v:.2f}{mark} | {scan.median_dsc[k]:.4f} | {scan.dsc[k].mean():.4f} | "
             f"{scan.median_tpr[k]:.4f} | {wins[k]:.1%} |"
         )
+    lines += [
+        "",
+        f"chosen: {best:.2f} (the highest median DSC among the thresholds that beat "
+        f"{REFERENCE} in at least {CONFIDENCE * 100:g} % of {RESAMPLES} paired bootstrap "
+        f"resamples; {REFERENCE} if none)",
+    ]
     return "\n".join(lines) + "\n"

@@ -173,6 +173,9 @@ def test_shipped_card_thresholds_are_the_predictors_default(tmp_path):
     card_path.write_text(json.dumps(card | {"sha256": "0" * 64}))
     with pytest.raises(ValueError, match="checksum"):
         AttachmentPredictor.from_pretrained(shipped)
+    card_path.write_text("{not json")
+    with pytest.raises(ValueError, match=r"path: the model card .* is not valid"):
+        AttachmentPredictor.from_pretrained(shipped)
 
 
 def test_table1_names_the_threshold_it_was_cut_at():
