@@ -15,6 +15,7 @@ import sys
 from collections.abc import Callable
 from dataclasses import MISSING, fields
 
+from banet.compare import RESAMPLES
 from banet.data import SPLITS
 from banet.model import PRECISIONS, UNetConfig
 from banet.train import HELP, TrainConfig
@@ -400,7 +401,7 @@ def _add_evaluate(p: argparse.ArgumentParser) -> None:
 
 
 def _run_evaluate(args: argparse.Namespace) -> int:
-    from banet.evaluate import evaluate, markdown_report, write_report
+    from banet.evaluate import evaluate, write_report
     from banet.predict import model_threshold
 
     threshold = args.threshold
@@ -417,8 +418,7 @@ def _run_evaluate(args: argparse.Namespace) -> int:
         limit=args.limit,
         progress=not args.no_progress,
     )
-    write_report(scores, args.out, threshold=threshold)
-    print(markdown_report(scores, threshold=threshold))
+    print(write_report(scores, args.out, threshold=threshold).read_text(), end="")
     if args.figure_samples > 0:
         from pathlib import Path
 
@@ -457,6 +457,52 @@ def _run_breakdown(args: argparse.Namespace) -> int:
     if not Path(args.samples).is_file():
         raise ValueError(f"SAMPLES_CSV: {args.samples} is not a file")
     text = breakdown_report(read_samples(args.samples), args.config)
+    print(text, end="")
+    if args.out:
+        atomic_write_text(args.out, text)
+    return 0
+
+
+def _add_compare(p: argparse.ArgumentParser) -> None:
+    p.add_argument("samples", metavar="SAMPLES_CSV", help="samples.csv of `banet evaluate`")
+    p.add_argument(
+        "against",
+        metavar="OTHER_CSV",
+        nargs="?",
+        help="samples.csv of another evaluation of the same test set, for paired differences",
+    )
+    p.add_argument("--names", nargs=2, default=("A", "B"), help="names of the two evaluations")
+    p.add_argument(
+        "--resamples", type=int, default=RESAMPLES, help=f"bootstrap resamples (1-{_MAX_RESAMPLES})"
+    )
+    p.add_argument("--out", metavar="FILE", help="also write the tables to this markdown file")
+
+
+# Each resample is a row of indices into the samples: 20000 x 380 is 61 MB.
+_MAX_RESAMPLES = 20000
+
+
+def _run_compare(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from banet.breakdown import read_samples
+    from banet.compare import paired_report, target_report
+    from dissect_env.fileio import atomic_write_text
+
+    if not 1 <= args.resamples <= _MAX_RESAMPLES:
+        raise ValueError(
+            f"--resamples must be between 1 and {_MAX_RESAMPLES}, got {args.resamples}"
+        )
+    if any("|" in n or not n.strip() for n in args.names):
+        raise ValueError(f"--names: expected two non-empty names without '|', got {args.names}")
+    for name, path in (("SAMPLES_CSV", args.samples), ("OTHER_CSV", args.against)):
+        if path is not None and not Path(path).is_file():
+            raise ValueError(f"{name}: {path} is not a file")
+    cols = read_samples(args.samples)
+    text = target_report(cols, resamples=args.resamples)
+    if args.against is not None:
+        other = read_samples(args.against)
+        text += "\n" + paired_report(cols, other, tuple(args.names), resamples=args.resamples)
     print(text, end="")
     if args.out:
         atomic_write_text(args.out, text)
@@ -753,6 +799,11 @@ SUBCOMMANDS: dict[
         "Table I's Test row split by visible part, attached share and grasp displacement",
         _add_breakdown,
         _run_breakdown,
+    ),
+    "compare": (
+        "Table I's figures with bootstrap intervals: against the paper, or two evaluations paired",
+        _add_compare,
+        _run_compare,
     ),
     "calibrate": (
         "average the BatchNorm statistics of trained weights over many training batches",

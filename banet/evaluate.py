@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from banet.breakdown import breakdown_report, read_samples
+from banet.compare import TESTV_VISIBLE, in_testv, target_report
 from banet.data import material_of, open_dataset
 from banet.grid import GridSpec
 from banet.metrics import dice_score, median_iqr_text, true_positive_rate
@@ -32,7 +33,6 @@ from dissect_env.sim import Material, StaticSolver, displacement_grasp
 from dissect_env.tissue.mesh import TetMesh
 
 CONFIGS = ("Zero", "All", "Same", "Test")
-TESTV_VISIBLE = 0.5
 
 
 @dataclass(frozen=True)
@@ -187,7 +187,7 @@ PAPER_TABLE_I = {
 
 def table_rows(scores: list[SampleScores]) -> dict[str, dict[str, str]]:
     """Median (25-75 %) of DSC, TPR %, AVE and MVE mm per row of Table I, plus counts."""
-    low_vis = [s for s in scores if s.visible_fraction < TESTV_VISIBLE]
+    low_vis = [s for s in scores if in_testv(s.visible_fraction)]
     rows = {}
     for row, subset, key in [(c, scores, c) for c in CONFIGS] + [("TestV", low_vis, "Test")]:
         rows[row] = {
@@ -247,19 +247,22 @@ def sample_columns(scores: list[SampleScores]) -> dict[str, np.ndarray]:
 def write_report(
     scores: list[SampleScores], out: str | os.PathLike, threshold: float | None = None
 ) -> Path:
-    """Write the markdown table (`markdown_report`), the per-sample CSV and the Test row by
-    sample difficulty (`banet.breakdown`, ``breakdown.md``) under `out`; returns the table's
-    path."""
+    """Write the per-sample CSV, the markdown table (`markdown_report`, then the four target
+    figures with their bootstrap intervals, `banet.compare`) and the Test row by sample
+    difficulty (`banet.breakdown`, ``breakdown.md``) under `out`; returns the table's path."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(out / "table1.md", markdown_report(scores, threshold=threshold))
     cols = sample_columns(scores)
     fmt = {"index": "d", "visible_fraction": ".4f", "grasp_displacement_mm": ".3f"}
     lines = [",".join(cols)]
     for i in range(len(scores)):
         lines.append(",".join(f"{v[i]:{fmt.get(k, '.5g')}}" for k, v in cols.items()))
     atomic_write_text(out / "samples.csv", "\n".join(lines) + "\n")
-    # From the CSV as written, so that `banet breakdown samples.csv` gives the same tables (the
-    # attached share derived from rounded scores can fall on the other side of a bin edge).
-    atomic_write_text(out / "breakdown.md", breakdown_report(read_samples(out / "samples.csv")))
+    # From the CSV as written, so that `banet breakdown samples.csv` and `banet compare
+    # samples.csv` give the same tables (the attached share derived from rounded scores can
+    # fall on the other side of a bin edge).
+    written = read_samples(out / "samples.csv")
+    table = markdown_report(scores, threshold=threshold) + "\n" + target_report(written)
+    atomic_write_text(out / "table1.md", table)
+    atomic_write_text(out / "breakdown.md", breakdown_report(written))
     return out / "table1.md"

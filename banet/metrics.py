@@ -17,6 +17,7 @@ import numpy as np
 __all__ = [
     "Summary",
     "binarize",
+    "bootstrap_draws",
     "check_threshold",
     "confusion_counts",
     "dice_from_counts",
@@ -128,6 +129,16 @@ def finite_values(values, scale: float = 1.0) -> np.ndarray:
     what the tables summarise, so that a failed solve's missing AVE drops out of its column."""
     v = np.asarray([x for x in values if x is not None], dtype=np.float64).ravel() * scale
     return v[np.isfinite(v)]
+
+
+def bootstrap_draws(n: int, resamples: int, seed: int = 0) -> np.ndarray:
+    """(resamples, n) indices of samples drawn with replacement: one bootstrap resample a row.
+    Statistics of several arrays taken with the same draws are paired."""
+    if n < 1:
+        raise ValueError(f"n: expected at least one sample to resample, got {n}")
+    if resamples < 1:
+        raise ValueError(f"resamples: expected a positive count, got {resamples}")
+    return np.random.default_rng(seed).integers(0, n, size=(resamples, n))
 
 
 def median_iqr_text(values, fmt: str, scale: float = 1.0) -> str:

@@ -20,7 +20,13 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from banet.metrics import check_threshold, confusion_counts, dice_from_counts, tpr_from_counts
+from banet.metrics import (
+    bootstrap_draws,
+    check_threshold,
+    confusion_counts,
+    dice_from_counts,
+    tpr_from_counts,
+)
 from banet.score import batch_probabilities
 
 DEFAULT_THRESHOLDS = tuple(round(0.05 * k, 2) for k in range(1, 20))
@@ -58,7 +64,7 @@ class ThresholdScan:
         if ref.size == 0:
             raise ValueError(f"thresholds: the scan must include the reference {REFERENCE}")
         n = self.dsc.shape[1]
-        draw = np.random.default_rng(seed).integers(0, n, size=(resamples, n))
+        draw = bootstrap_draws(n, resamples, seed)
         base = np.median(self.dsc[ref[0]][draw], axis=1)
         return np.array([(np.median(d[draw], axis=1) > base).mean() for d in self.dsc])
 

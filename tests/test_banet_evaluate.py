@@ -6,6 +6,7 @@ import torch
 from small_samples import SMALL
 
 from banet.breakdown import breakdown_report, read_samples
+from banet.compare import target_report
 from banet.evaluate import CONFIGS, evaluate, markdown_report, table_rows, write_report
 from banet.generate import generate
 from banet.model import UNet, UNetConfig, save_weights
@@ -47,7 +48,10 @@ def test_report_layout(scored, tmp_path):
         assert f"| *{name}* |" in text
     assert "0.82 (0.70-0.88)" in text  # the paper's Test row beside ours
     table = write_report(scores, tmp_path)
-    assert table.read_text() == text
+    # The table, then the target figures with their intervals, from the CSV as written (what
+    # `banet compare samples.csv` prints).
+    written = read_samples(tmp_path / "samples.csv")
+    assert table.read_text() == text + "\n" + target_report(written)
     csv = (tmp_path / "samples.csv").read_text().splitlines()
     assert len(csv) == 1 + len(scores) and csv[0].startswith("index,visible_fraction")
     first = scores[0]
