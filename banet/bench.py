@@ -3,8 +3,10 @@
 One prediction = voxelization of a random tissue's rest surface and visible displacement,
 host-to-device copy, the UNet, device-to-host copy, and the inverse map to the nodes
 (`AttachmentPredictor.predict`). The split between voxelization, network and inverse map is
-timed separately from the same inputs. Weights do not change the latency; without shipped
-weights, ``--random-weights`` times an untrained network of the default architecture.
+timed separately from the same inputs. ``region="tissue"`` times the predictor that decodes
+only the cells around the tissue (`banet.region`; same per-node probabilities). Weights do not
+change the latency; without shipped weights, ``--random-weights`` times an untrained network of
+the default architecture.
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ def run_bench(
     threads: int | None = 2,
     precision: str = "auto",
     symmetric: bool = False,
+    region: str = "grid",
 ) -> dict[str, float | str]:
     """Median seconds of: the whole prediction, voxelization, network (with copies), inverse."""
     import torch
@@ -42,7 +45,7 @@ def run_bench(
 
             weights = stack.enter_context(random_weights_file(seed))
         predictor = AttachmentPredictor.from_pretrained(
-            weights, device=device, precision=precision, symmetric=symmetric
+            weights, device=device, precision=precision, symmetric=symmetric, region=region
         )
     rng = np.random.default_rng(seed)
     mesh = generate_tissue(rng=rng)
@@ -56,7 +59,8 @@ def run_bench(
         t1 = time.perf_counter()
         grid = voxelize(mesh, disp, visible, predictor.grid)
         t2 = time.perf_counter()
-        prob = predictor._network(grid[None])
+        box = predictor._tissue_box([mesh]) if region == "tissue" else None
+        prob = np.nan_to_num(predictor._network(grid[None], box), nan=0.0)
         t3 = time.perf_counter()
         grid_to_nodes(prob[0], mesh, predictor.grid)
         t4 = time.perf_counter()
@@ -65,7 +69,8 @@ def run_bench(
                 times[name].append(dt)
     return {name: statistics.median(v) for name, v in times.items()} | {
         "format": str(predictor.net.dtype).removeprefix("torch.")
-        + (", 8 symmetric passes" if symmetric else ""),
+        + (", 8 symmetric passes" if symmetric else "")
+        + (", decoded on the tissue's cells" if region == "tissue" else ""),
         "nodes": float(mesh.num_nodes),
         "tets": float(mesh.num_tets),
     }

@@ -618,6 +618,13 @@ def _add_bench(p: argparse.ArgumentParser) -> None:
     p.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
     p.add_argument("--precision", choices=PRECISIONS, default="auto", help=_PRECISION_HELP)
     p.add_argument("--symmetric", action="store_true", help=_SYMMETRIC_HELP)
+    p.add_argument(
+        "--region",
+        choices=("grid", "tissue"),
+        default="grid",
+        help="network output on every cell (default) or only around the tissue (same per-node "
+        "probabilities, faster)",
+    )
     p.add_argument("--repeats", type=int, default=50, help="timed predictions (default 50)")
     p.add_argument("--threads", type=int, default=2, help="CPU threads for torch (default 2)")
 
@@ -633,6 +640,7 @@ def _run_bench(args: argparse.Namespace) -> int:
         threads=args.threads,
         precision=args.precision,
         symmetric=args.symmetric,
+        region=args.region,
     )
     print(format_bench(result, args.device))
     return 0

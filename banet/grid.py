@@ -234,6 +234,17 @@ class GridPlacement:
         out = out.astype(np.float32)
         return out[0] if v.ndim == 3 else out.T.copy()
 
+    def sampled_cells(self, points: np.ndarray) -> tuple[tuple[int, ...], tuple[int, ...]]:
+        """(lo, hi): the box of cells, ``lo <= i < hi`` per axis, that `sample` reads for these
+        points (each point's lower cell corner and the next cell)."""
+        r = self.spec.resolution
+        inside = self.contains(points)
+        if not inside.all():
+            raise ValueError(f"points: {int((~inside).sum())} points lie outside the grid")
+        u = np.clip(self.continuous_index(points), 0.0, r - 1.0)
+        i0 = np.minimum(np.floor(u).astype(np.int64), r - 2)
+        return tuple(int(v) for v in i0.min(axis=0)), tuple(int(v) + 2 for v in i0.max(axis=0))
+
     def cell_values(self, values: np.ndarray, points: np.ndarray) -> np.ndarray:
         """Value of the cell that holds each point: (P,) or (P, C) float32."""
         v = self._check_values(values)

@@ -7,6 +7,8 @@ back to the rest nodes (trilinear). The per-node probabilities become boundary c
 `attached_nodes` (at the model's decision threshold: its card's, chosen on held-out data by
 `banet threshold`, else 0.5) or as weights. ``symmetric=True`` averages the network over the
 grid's 8 symmetries (`banet.symmetry`): more accurate, 8 times the network's time.
+``region="tissue"`` decodes only the cells around the tissue (`banet.region`): the same
+per-node probabilities in about half the CPU time, the grid NaN elsewhere.
 """
 
 from __future__ import annotations
@@ -25,10 +27,13 @@ import torch
 from banet.grid import GridSpec
 from banet.metrics import check_threshold
 from banet.model import load_weights, optimize_for_inference
+from banet.region import Box, box_logits
 from banet.symmetry import symmetric_probabilities
 from banet.voxelize import grid_to_nodes, voxelize
 from dissect_env.tissue.mesh import TetMesh
 
+REGIONS = ("grid", "tissue")
+"""Where `AttachmentPredictor` computes the network's output (its ``region``)."""
 SHIPPED_WEIGHTS = "banet_default.pt"
 SHIPPED_CARD = "banet_default.json"
 """The model card beside the weights: sha256, model and grid config, data version, Table I."""
@@ -44,7 +49,8 @@ class Prediction:
     probabilities: np.ndarray
     """(N,) float32, at the rest nodes."""
     grid: np.ndarray
-    """(R, R, R) float32 probabilities on the input grid."""
+    """(R, R, R) float32 probabilities on the input grid (NaN outside the tissue's cells when
+    the predictor's ``region`` is "tissue")."""
     seconds: float
     """Wall time of the whole prediction (voxelization, copies, network, inverse map)."""
     threshold: float = DEFAULT_THRESHOLD
@@ -155,7 +161,15 @@ class AttachmentPredictor:
         card: dict | None = None,
         symmetric: bool = False,
         threshold: float | None = None,
+        region: str = "grid",
     ):
+        if region not in REGIONS:
+            raise ValueError(f"region: expected one of {REGIONS}, got {region!r}")
+        if region == "tissue" and symmetric:
+            raise ValueError("region: 'tissue' is for one pass; symmetric=True needs 'grid'")
+        self.region = region
+        """"grid": the network's output on every cell; "tissue": only on the box of cells the
+        rest nodes read (`banet.region`), the same per-node probabilities in less time."""
         self.device = torch.device(device)
         self.grid = grid
         self.card = card or {}
@@ -176,12 +190,15 @@ class AttachmentPredictor:
         precision: str = "auto",
         symmetric: bool = False,
         threshold: float | None = None,
+        region: str = "grid",
     ) -> AttachmentPredictor:
         """Load the shipped model (``path=None``) or a weights file / training checkpoint.
 
         precision: see `banet.model.resolve_precision`; symmetric: average over the grid's
         8 symmetries (8 network passes); threshold: decision threshold of the predictions
-        (default: the shipped card's for that mode, 0.5 for other files).
+        (default: the shipped card's for that mode, 0.5 for other files); region: "grid"
+        (every cell of `Prediction.grid`) or "tissue" (only the cells around the tissue, NaN
+        elsewhere: the same per-node probabilities, about twice as fast on a CPU).
         """
         if device not in ("cpu", "cuda") and not str(device).startswith("cuda:"):
             raise ValueError(f"device: expected 'cpu' or 'cuda', got {device!r}")
@@ -192,17 +209,30 @@ class AttachmentPredictor:
         grid = GridSpec.from_dict(card["grid"]) if "grid" in card else GridSpec()
         if grid.resolution % (2 ** (len(model.config.widths) - 1)):
             raise ValueError(f"path: grid resolution {grid.resolution} does not suit the model")
-        return cls(model, grid, device, precision, card or extra, symmetric, threshold)
+        return cls(model, grid, device, precision, card or extra, symmetric, threshold, region)
 
-    def _network(self, grids: np.ndarray) -> np.ndarray:
+    def _network(self, grids: np.ndarray, box: Box | None = None) -> np.ndarray:
+        """(B, R, R, R) probabilities; with `box`, NaN outside it."""
         x = torch.from_numpy(np.ascontiguousarray(grids, dtype=np.float32))
         with torch.inference_mode():
             x = x.to(self.device, non_blocking=True)
             if self.symmetric:
                 prob = symmetric_probabilities(self.net, x)
+            elif box is not None:
+                inside = torch.sigmoid(box_logits(self.net, x, box))[:, 0].cpu().numpy()
+                prob = np.full(grids.shape[:1] + grids.shape[2:], np.nan, dtype=np.float32)
+                prob[(slice(None), *box.within(Box((0, 0, 0), grids.shape[2:])))] = inside
+                return prob
             else:
                 prob = torch.sigmoid(self.net(x).float())
             return prob[:, 0].cpu().numpy()
+
+    def _tissue_box(self, meshes: list[TetMesh]) -> Box:
+        """The cells that the inverse map reads for every mesh's rest nodes."""
+        boxes = [self.grid.place(m.nodes).sampled_cells(m.nodes) for m in meshes]
+        lo = tuple(min(b[0][a] for b in boxes) for a in range(3))
+        hi = tuple(max(b[1][a] for b in boxes) for a in range(3))
+        return Box(lo, hi)
 
     def predict(
         self, mesh: TetMesh, visible_mask: np.ndarray, displacement: np.ndarray
@@ -224,10 +254,12 @@ class AttachmentPredictor:
                 for m, v, d in items
             ]
         )
-        prob = self._network(grids)
+        box = self._tissue_box([m for m, _, _ in items]) if self.region == "tissue" else None
+        prob = self._network(grids, box)
+        read = prob if box is None else np.nan_to_num(prob, nan=0.0)  # NaN only where unread
         nodes = [
             grid_to_nodes(p, m, self.grid).astype(np.float32)
-            for p, (m, _, _) in zip(prob, items, strict=True)
+            for p, (m, _, _) in zip(read, items, strict=True)
         ]
         seconds = (time.perf_counter() - start) / len(items)
         return [

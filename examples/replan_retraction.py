@@ -35,8 +35,9 @@ def _predictor(args):
         from banet.model import UNetConfig, random_weights_file
 
         with random_weights_file(args.seed, UNetConfig(widths=(4, 8, 8, 8, 8))) as path:
-            return AttachmentPredictor.from_pretrained(path, device=args.device)
-    return AttachmentPredictor.from_pretrained(args.weights, device=args.device)
+            return AttachmentPredictor.from_pretrained(path, device=args.device, region="tissue")
+    # The test bench reads the per-node probabilities alone: decode only the tissue's cells.
+    return AttachmentPredictor.from_pretrained(args.weights, device=args.device, region="tissue")
 
 
 _WORKER: dict = {}

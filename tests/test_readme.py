@@ -28,3 +28,6 @@ def test_at_a_glance_snippet_predicts(tmp_path, monkeypatch):
     attached = pred.attached_nodes(mesh=mesh)
     assert not np.any(attached & ~mesh.surface_mask())
     assert pred.threshold == 0.5  # the shipped card's, as the snippet's comment says
+    raw = ns["raw"]
+    fast = ns["fast"].predict(mesh, raw["visible"], raw["displacement"])
+    np.testing.assert_allclose(fast.probabilities, pred.probabilities, atol=1e-5)
