@@ -71,6 +71,20 @@ def test_prediction_matches(tmp_path, tissue):
     np.testing.assert_allclose(probs[0], probs[1], atol=2e-3)
 
 
+def test_tissue_region_on_cuda_matches_the_whole_grid(tissue):
+    """`region="tissue"` on CUDA (fp16, the default there) gives the whole grid's nodes."""
+    mesh, attached = tissue
+    visible = mesh.surface_mask() & ~attached
+    disp = np.where(visible[:, None], 0.01, 0.0) * np.ones((1, 3), dtype=np.float32)
+    probs = [
+        AttachmentPredictor.from_pretrained(device="cuda", region=r)
+        .predict(mesh, visible, disp.astype(np.float32))
+        .probabilities
+        for r in ("grid", "tissue")
+    ]
+    np.testing.assert_allclose(probs[0], probs[1], atol=2e-3)
+
+
 def test_float32_scores_match(tmp_path, tissue):
     """`banet score --device cuda --precision fp32` (how a GPU run's candidates are chosen)
     gives the CPU's float32 scores."""
