@@ -59,8 +59,7 @@ def run_bench(
         t1 = time.perf_counter()
         grid = voxelize(mesh, disp, visible, predictor.grid)
         t2 = time.perf_counter()
-        box = predictor._tissue_box([mesh]) if region == "tissue" else None
-        prob = np.nan_to_num(predictor._network(grid[None], box), nan=0.0)
+        _, prob = predictor.probabilities(grid[None], [mesh])
         t3 = time.perf_counter()
         grid_to_nodes(prob[0], mesh, predictor.grid)
         t4 = time.perf_counter()

@@ -217,11 +217,7 @@ class GridPlacement:
         """
         r = self.spec.resolution
         v = self._check_values(values)
-        inside = self.contains(points)
-        if not inside.all():
-            raise ValueError(f"points: {int((~inside).sum())} points lie outside the grid")
-        u = np.clip(self.continuous_index(points), 0.0, r - 1.0)
-        i0 = np.minimum(np.floor(u).astype(np.int64), r - 2)
+        u, i0 = self._lower_corners(points)
         t = u - i0
         flat = v.reshape(-1, r**3) if v.ndim == 4 else v.reshape(1, -1)
         out = np.zeros((flat.shape[0], u.shape[0]), dtype=np.float64)
@@ -237,13 +233,18 @@ class GridPlacement:
     def sampled_cells(self, points: np.ndarray) -> tuple[tuple[int, ...], tuple[int, ...]]:
         """(lo, hi): the box of cells, ``lo <= i < hi`` per axis, that `sample` reads for these
         points (each point's lower cell corner and the next cell)."""
+        i0 = self._lower_corners(points)[1]
+        return tuple(int(v) for v in i0.min(axis=0)), tuple(int(v) + 2 for v in i0.max(axis=0))
+
+    def _lower_corners(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(continuous index clipped to the centre hull, the lower corner cell of each point's
+        interpolation cube); raises if a point lies outside the grid."""
         r = self.spec.resolution
         inside = self.contains(points)
         if not inside.all():
             raise ValueError(f"points: {int((~inside).sum())} points lie outside the grid")
         u = np.clip(self.continuous_index(points), 0.0, r - 1.0)
-        i0 = np.minimum(np.floor(u).astype(np.int64), r - 2)
-        return tuple(int(v) for v in i0.min(axis=0)), tuple(int(v) + 2 for v in i0.max(axis=0))
+        return u, np.minimum(np.floor(u).astype(np.int64), r - 2)
 
     def cell_values(self, values: np.ndarray, points: np.ndarray) -> np.ndarray:
         """Value of the cell that holds each point: (P,) or (P, C) float32."""

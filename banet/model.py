@@ -162,7 +162,9 @@ class UNet(nn.Module):
         self.drop_up = nn.ModuleList(drop(cfg.dropout) for _ in range(len(w) - 1))
         self.head = nn.Conv3d(w[0], 1, 1)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def check_input(self, x: torch.Tensor) -> None:
+        """Raise a clear error unless ``x`` is (B, in_channels, D, D, D) with D a multiple of
+        `UNetConfig.min_size`."""
         cfg = self.config
         if x.dim() != 5 or x.shape[1] != cfg.in_channels:
             raise ValueError(
@@ -172,12 +174,21 @@ class UNet(nn.Module):
             raise ValueError(
                 f"x's spatial sizes must be multiples of {cfg.min_size}, got {tuple(x.shape[2:])}"
             )
+
+    def encode(self, x: torch.Tensor) -> list[torch.Tensor]:
+        """The encoder's output at every level, finest first (the skips and the bottleneck)."""
         skips = []
         for level, block in enumerate(self.enc):
             if level > 0:
                 x = self.drop_down[level - 1](F.max_pool3d(x, 2))
             x = block(x)
             skips.append(x)
+        return skips
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        self.check_input(x)
+        skips = self.encode(x)
+        x = skips[-1]
         for level in range(len(self.dec) - 1, -1, -1):
             skip = skips[level]
             x = F.interpolate(x, size=skip.shape[2:], mode="trilinear", align_corners=False)
@@ -321,11 +332,13 @@ class InferenceUNet(nn.Module):
         self.net, self.dtype, self.channels_last = net, dtype, channels_last
         self.config = net.config
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def prepare(self, x: torch.Tensor) -> torch.Tensor:
+        """Float32 input as the folded network takes it: its dtype and memory format."""
         x = x.to(self.dtype)
-        if self.channels_last:
-            x = x.contiguous(memory_format=torch.channels_last_3d)
-        return self.net(x).float().contiguous()
+        return x.contiguous(memory_format=torch.channels_last_3d) if self.channels_last else x
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.net(self.prepare(x)).float().contiguous()
 
 
 def optimize_for_inference(

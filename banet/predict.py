@@ -168,8 +168,8 @@ class AttachmentPredictor:
         if region == "tissue" and symmetric:
             raise ValueError("region: 'tissue' is for one pass; symmetric=True needs 'grid'")
         self.region = region
-        """"grid": the network's output on every cell; "tissue": only on the box of cells the
-        rest nodes read (`banet.region`), the same per-node probabilities in less time."""
+        """Where the network's output is computed: "grid", every cell; "tissue", the box of
+        cells the rest nodes read (`banet.region`): the same per-node probabilities, faster."""
         self.device = torch.device(device)
         self.grid = grid
         self.card = card or {}
@@ -212,17 +212,14 @@ class AttachmentPredictor:
         return cls(model, grid, device, precision, card or extra, symmetric, threshold, region)
 
     def _network(self, grids: np.ndarray, box: Box | None = None) -> np.ndarray:
-        """(B, R, R, R) probabilities; with `box`, NaN outside it."""
+        """(B, R, R, R) probabilities of the whole grid, or of `box` alone ((B, *box size))."""
         x = torch.from_numpy(np.ascontiguousarray(grids, dtype=np.float32))
         with torch.inference_mode():
             x = x.to(self.device, non_blocking=True)
             if self.symmetric:
                 prob = symmetric_probabilities(self.net, x)
             elif box is not None:
-                inside = torch.sigmoid(box_logits(self.net, x, box))[:, 0].cpu().numpy()
-                prob = np.full(grids.shape[:1] + grids.shape[2:], np.nan, dtype=np.float32)
-                prob[(slice(None), *box.within(Box((0, 0, 0), grids.shape[2:])))] = inside
-                return prob
+                prob = torch.sigmoid(box_logits(self.net, x, box))
             else:
                 prob = torch.sigmoid(self.net(x).float())
             return prob[:, 0].cpu().numpy()
@@ -233,6 +230,23 @@ class AttachmentPredictor:
         lo = tuple(min(b[0][a] for b in boxes) for a in range(3))
         hi = tuple(max(b[1][a] for b in boxes) for a in range(3))
         return Box(lo, hi)
+
+    def probabilities(
+        self, grids: np.ndarray, meshes: list[TetMesh]
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """(B, R, R, R) probabilities of voxelized `grids` of these meshes, twice: as
+        `Prediction.grid` holds them (NaN outside the tissue's box for ``region="tissue"``),
+        and with 0 there instead, for the inverse map, which reads only the box."""
+        if self.region == "grid":
+            prob = self._network(grids)
+            return prob, prob
+        box = self._tissue_box(meshes)
+        inside = self._network(grids, box)
+        where = (slice(None), *box.within(Box((0, 0, 0), grids.shape[2:])))
+        shape = grids.shape[:1] + grids.shape[2:]
+        shown, read = np.full(shape, np.nan, np.float32), np.zeros(shape, np.float32)
+        shown[where] = read[where] = inside  # a NaN inside the box stays, and is caught
+        return shown, read
 
     def predict(
         self, mesh: TetMesh, visible_mask: np.ndarray, displacement: np.ndarray
@@ -254,9 +268,7 @@ class AttachmentPredictor:
                 for m, v, d in items
             ]
         )
-        box = self._tissue_box([m for m, _, _ in items]) if self.region == "tissue" else None
-        prob = self._network(grids, box)
-        read = prob if box is None else np.nan_to_num(prob, nan=0.0)  # NaN only where unread
+        prob, read = self.probabilities(grids, [m for m, _, _ in items])
         nodes = [
             grid_to_nodes(p, m, self.grid).astype(np.float32)
             for p, (m, _, _) in zip(read, items, strict=True)

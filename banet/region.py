@@ -30,8 +30,10 @@ class Box:
 
     def __post_init__(self) -> None:
         lo, hi = tuple(int(v) for v in self.lo), tuple(int(v) for v in self.hi)
-        if len(lo) != 3 or len(hi) != 3 or any(a >= b for a, b in zip(lo, hi, strict=True)):
-            raise ValueError(f"box: expected lo < hi on 3 axes, got lo={self.lo}, hi={self.hi}")
+        if len(lo) != 3 or len(hi) != 3 or any(not 0 <= a < b for a, b in zip(lo, hi, strict=True)):
+            raise ValueError(
+                f"box: expected 0 <= lo < hi on 3 axes, got lo={self.lo}, hi={self.hi}"
+            )
         object.__setattr__(self, "lo", lo)
         object.__setattr__(self, "hi", hi)
 
@@ -43,11 +45,11 @@ class Box:
         """The cells of the next coarser level (`size` cells) to double, with
         ``F.interpolate(scale_factor=2, mode="trilinear")``, into a tensor that is right on this
         box. Fine cell ``2j`` reads coarse cells ``j - 1`` and ``j``, ``2j + 1`` reads ``j`` and
-        ``j + 1``; the doubled tensor's outermost cells clamp where a grid cell lies beyond the
-        cut, so they must fall outside this box unless the cut is at a grid face."""
+        ``j + 1``. The doubled cut's outermost cells, ``2 lo'`` and ``2 hi' - 1``, clamp where
+        the grid goes on beyond the cut; with these bounds they fall outside this box."""
         return Box(
-            tuple(max(0, v // 2 - 1) for v in self.lo),
-            tuple(min(size, (v - 1) // 2 + 2) for v in self.hi),
+            tuple(max(0, (v - 1) // 2) for v in self.lo),
+            tuple(min(size, v // 2 + 1) for v in self.hi),
         )
 
     def within(self, outer: Box) -> tuple[slice, slice, slice]:
@@ -79,27 +81,20 @@ def box_logits(net: InferenceUNet, x: torch.Tensor, box: Box) -> torch.Tensor:
     """(B, 1, *box size) logits of `net` on `box` of the input grids ``x`` (B, C, D, D, D):
     the same, to float rounding, as ``net(x)`` cut to `box`, in less time (module docstring)."""
     unet = net.net
-    sizes = [x.shape[2] >> level for level in range(len(unet.enc))]
-    if any(s != x.shape[2] for s in x.shape[2:]):
+    unet.check_input(x)
+    if len(set(x.shape[2:])) != 1:
         raise ValueError(f"x: expected a cubic grid, got spatial shape {tuple(x.shape[2:])}")
+    sizes = [x.shape[2] >> level for level in range(len(unet.enc))]
     if any(v > sizes[0] for v in box.hi):
         raise ValueError(f"box: {box} exceeds the grid of {sizes[0]} cells")
-    x = x.to(net.dtype)
-    if net.channels_last:
-        x = x.contiguous(memory_format=torch.channels_last_3d)
-    skips = []
-    for level, block in enumerate(unet.enc):
-        if level > 0:
-            x = F.max_pool3d(x, 2)
-        x = block(x)
-        skips.append(x)
+    skips = unet.encode(net.prepare(x))
     boxes = _level_boxes(box, sizes, unet.config.convs)
-    full = Box((0, 0, 0), (sizes[-1],) * 3)
-    have, covers = x, full  # the coarser level's output and the box it covers
+    have, covers = skips[-1], Box((0, 0, 0), (sizes[-1],) * 3)  # a level's output, its box
     for level in range(len(unet.dec) - 1, -1, -1):
         need, work = boxes[level]
         src = work.coarse(sizes[level + 1])
         up = F.interpolate(src.cut(have, covers), scale_factor=2, mode="trilinear")
+        up = unet.drop_up[level](up)
         doubled = Box(tuple(2 * v for v in src.lo), tuple(2 * v for v in src.hi))
         level_box = Box((0, 0, 0), (sizes[level],) * 3)
         inp = torch.cat([work.cut(up, doubled), work.cut(skips[level], level_box)], dim=1)

@@ -49,6 +49,73 @@ def test_box_equals_the_whole_grid(cfg):
             assert float((out - expected).abs().max()) <= 1e-5 * scale, (lo, hi)
 
 
+def test_coarse_cut_doubles_to_the_whole_grids_values():
+    """Over every box along one axis, doubling the coarse cut and cropping gives exactly what
+    doubling the whole level gives."""
+    coarse = torch.randn(1, 2, 8, 8, 8)
+    whole = torch.nn.functional.interpolate(coarse, size=(16, 16, 16), mode="trilinear")
+    fine_all, coarse_all = Box((0, 0, 0), (16, 16, 16)), Box((0, 0, 0), (8, 8, 8))
+    for lo in range(16):
+        for hi in range(lo + 1, 17):
+            box = Box((lo, 0, 3), (hi, 16, 9))
+            src = box.coarse(8)
+            up = torch.nn.functional.interpolate(
+                src.cut(coarse, coarse_all), scale_factor=2, mode="trilinear"
+            )
+            doubled = Box(tuple(2 * v for v in src.lo), tuple(2 * v for v in src.hi))
+            assert torch.equal(box.cut(up, doubled), box.cut(whole, fine_all)), (lo, hi)
+
+
+def test_five_levels_at_64_cubed_small_and_odd_boxes():
+    net = _trained_like(UNetConfig(widths=(2, 2, 3, 3, 4)))
+    x = torch.randn(1, 4, 64, 64, 64)
+    whole = Box((0, 0, 0), (64, 64, 64))
+    with torch.inference_mode():
+        ref = net(x)
+        for lo, hi in [
+            ((30, 29, 33), (35, 36, 34)),
+            ((17, 40, 1), (24, 41, 8)),
+            ((0, 63, 31), (5, 64, 32)),
+        ]:
+            box = Box(lo, hi)
+            expected = box.cut(ref, whole)
+            err = float((box_logits(net, x, box) - expected).abs().max())
+            assert err <= 1e-5 * float(expected.abs().max()), (lo, hi)
+
+
+def test_fine_levels_run_on_the_box_alone():
+    """The decoder's finest levels see a box of the grid, not the grid (else the speed-up is
+    not there, whatever the results)."""
+    net = _trained_like(UNetConfig(widths=(2, 2, 3, 3, 4)))
+    seen = {}
+    hooks = [
+        block[0].register_forward_hook(
+            lambda m, i, o, level=level: seen.update({level: i[0].shape})
+        )
+        for level, block in enumerate(net.net.dec)
+    ]
+    with torch.inference_mode():
+        box_logits(net, torch.randn(1, 4, 64, 64, 64), Box((28, 28, 30), (36, 36, 34)))
+    for h in hooks:
+        h.remove()
+    assert seen[0][2:] == (12, 12, 8)  # the box grown by the level's two convolutions
+    assert max(seen[1][2:]) < 32 and max(seen[2][2:]) < 16
+
+
+def test_nan_inside_the_box_is_not_hidden(weights, monkeypatch):
+    import banet.predict
+
+    tissue = AttachmentPredictor.from_pretrained(weights, precision="fp32", region="tissue")
+
+    def broken(net, x, box):
+        size = tuple(b - a for a, b in zip(box.lo, box.hi, strict=True))
+        return torch.full((x.shape[0], 1, *size), torch.nan)
+
+    monkeypatch.setattr(banet.predict, "box_logits", broken)
+    with pytest.raises(ValueError, match=r"finite|NaN"):
+        tissue.predict(*_view(3))
+
+
 def test_box_checks():
     with pytest.raises(ValueError, match="box"):
         Box((0, 0, 5), (4, 4, 5))
@@ -56,8 +123,10 @@ def test_box_checks():
         Box((0, 0), (4, 4))
     b = Box((2, 3, 4), (6, 7, 8))
     assert b.grow(3, 8) == Box((0, 0, 1), (8, 8, 8))
-    # Fine cells 2..5 read coarse cells 0..3; the cut keeps one more above for the crop.
+    # Fine cells 2..5 read coarse cells 0..3 (cell 2j reads j - 1 and j, 2j + 1 reads j, j + 1).
     assert Box((2, 2, 2), (6, 6, 6)).coarse(16) == Box((0, 0, 0), (4, 4, 4))
+    with pytest.raises(ValueError, match="box"):
+        Box((-1, 0, 0), (4, 4, 4))
     with pytest.raises(ValueError, match="does not lie within"):
         b.within(Box((3, 3, 3), (8, 8, 8)))
     net = _trained_like(UNetConfig(widths=(4, 8, 8, 8), convs=(1, 1, 1, 1)))

@@ -109,6 +109,12 @@ def test_check_env_on_the_wrapper(predictor):
 
 
 def test_bad_arguments(predictor):
+    import copy
+
+    tissue_only = copy.copy(predictor)
+    tissue_only.region = "tissue"  # leaves the grid NaN away from the tissue: the map needs it
+    with pytest.raises(ValueError, match="predictor"):
+        BANetObservation(TissueRetractionEnv(), predictor=tissue_only)
     with pytest.raises(ValueError, match="fusion"):
         BANetObservation(TissueRetractionEnv(), predictor=predictor, fusion="union")
     with pytest.raises(ValueError, match="predict_every"):

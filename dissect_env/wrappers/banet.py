@@ -101,6 +101,9 @@ class BANetObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
             from banet.predict import AttachmentPredictor
 
             predictor = AttachmentPredictor.from_pretrained(weights, device=device)
+        if getattr(predictor, "region", "grid") != "grid":
+            # The attachment map is read from the whole grid, which region="tissue" leaves NaN.
+            raise ValueError("predictor: expected region='grid' (the map reads every cell)")
         self.predictor = predictor
         self.fusion = fusion
         self.predict_every = predict_every
