@@ -18,7 +18,10 @@ fi
 # .warp-b, .warp-c and the repository pass 64 MiB since 2026-12-21: carry .warp-c with the next
 # call instead (`bash examples/gpu/clang.sh`) when this one is refused.
 [ -f .warp-c/warp-clang.so.xz ] && { bash "$(dirname "$0")/clang.sh" || exit 1; }
-[ -d .wheels-b ] && python3 -m pip install -q --no-deps --no-index --no-compile --target /tmp/pylib .wheels-b/*.whl
+# Every carried wheel folder (.wheels-b; .wheels-a too since 2026-12-23, when call 1 no longer has room for it).
+for w in .wheels-*/; do
+  [ -d "$w" ] && python3 -m pip install -q --no-deps --no-index --no-compile --target /tmp/pylib "$w"*.whl
+done
 python3 -c "import warp as wp; wp.init(); print('warp', wp.__version__, 'cpu', wp.is_cpu_available(), wp.get_cuda_devices())"
 if [ "${PIPELINE:-1}" != 0 ]; then
   source "$(dirname "$0")/start_pipeline.sh" || exit 1
